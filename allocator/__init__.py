@@ -9,18 +9,77 @@ The main entry points::
     allocator.probability(machine, "way2", station=1, pose={"z": 350, "x": -150, "c": 300})
     allocator.allocate(machine, target=0.667, radius=0.05)
 
-Sub-packages and modules hold the layers: :mod:`allocator.prob` (exact probabilities on
-arrays), :mod:`allocator.allocation` (the abstract allocation problem and its solvers),
-:mod:`allocator.compiled` (generated C), :mod:`allocator.workspace`,
-:mod:`allocator.sensitivity`, :mod:`allocator.synthesis`, :mod:`allocator.montecarlo`,
-:mod:`allocator.design`.
+The folders follow the data flow:
+
+* :mod:`allocator.model` — model files, the machine record, standards tables, grades → σ;
+* :mod:`allocator.kinematics` — transforms and the symbolic error model of a station;
+* :mod:`allocator.analysis` — workspace analysis and Eq. (6) sensitivity;
+* :mod:`allocator.synthesis` — exact first-order probability and Monte Carlo;
+* :mod:`allocator.allocation` — the abstract allocation problem, its solvers, and the
+  machine-level glue (:mod:`allocator.allocation.design`);
+* :mod:`allocator.report` — figures, atomic output files and the report sections;
+
+beside them :mod:`allocator.prob` (exact probabilities on arrays), :mod:`allocator.compiled`
+(generated C) and :mod:`allocator.cli`.
 """
 
-from .design import allocate
-from .errors import AllocatorError, InfeasibleError, ModelError, SolverError, StandardsError
-from .model import Machine, load_model, machine_from_dict
-from .synthesis import critical_pose, probability
-from .tolerances import budget_vector, sigmas, tolerance_bands
+import importlib
+import importlib.abc
+import importlib.util
+import sys
+
+# Modules that once lived at the package root keep their public names
+# (``allocator.montecarlo``, ``from allocator import workspace``, …). They are imported on
+# first use, so that ``import allocator`` stays as light as before.
+_MOVED = {
+    "design": "allocator.allocation.design",
+    "errormodel": "allocator.kinematics.errormodel",
+    "evaluate": "allocator.kinematics.evaluate",
+    "transforms": "allocator.kinematics.transforms",
+    "figures": "allocator.report.figures",
+    "figures_allocation": "allocator.report.figures_allocation",
+    "io": "allocator.report.io",
+    "montecarlo": "allocator.synthesis.montecarlo",
+    "sensitivity": "allocator.analysis.sensitivity",
+    "workspace": "allocator.analysis.workspace",
+    "standards": "allocator.model.standards",
+    "tolerances": "allocator.model.tolerances",
+}
+
+
+class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Resolves ``import allocator.<old name>`` to the module at its new place."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        prefix, _, name = fullname.rpartition(".")
+        if prefix == __name__ and name in _MOVED:
+            return importlib.util.spec_from_loader(fullname, self)
+        return None
+
+    def create_module(self, spec):
+        return importlib.import_module(_MOVED[spec.name.rpartition(".")[2]])
+
+    def exec_module(self, module):
+        pass  # already executed at its new place
+
+
+if not any(isinstance(f, _MovedModules) for f in sys.meta_path):
+    sys.meta_path.append(_MovedModules())
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        module = importlib.import_module(_MOVED[name])
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+from .allocation.design import allocate  # noqa: E402
+from .errors import AllocatorError, InfeasibleError, ModelError, SolverError, StandardsError  # noqa: E402
+from .model import Machine, load_model, machine_from_dict  # noqa: E402
+from .model.tolerances import budget_vector, sigmas, tolerance_bands  # noqa: E402
+from .synthesis import critical_pose, probability  # noqa: E402
 
 __all__ = [
     "AllocatorError", "InfeasibleError", "Machine", "ModelError", "SolverError", "StandardsError",

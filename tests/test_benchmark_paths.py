@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator import design, sigmas, synthesis
+from allocator import sigmas
+from allocator.allocation import design
+from allocator import synthesis
 from allocator.model import Machine, machine_from_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import allocator.io
+import allocator.report.io
 from allocator.cli import main
 from allocator.model import Machine, builtin_models
 
@@ -363,7 +363,7 @@ def test_failed_write_leaves_old_file_and_no_temporaries(capsys: pytest.CaptureF
             raise OSError(28, "No space left on device", str(dst))
         return real_replace(src, dst, *args, **kwargs)
 
-    monkeypatch.setattr(allocator.io.os, "replace", failing_replace)
+    monkeypatch.setattr(allocator.report.io.os, "replace", failing_replace)
     try:
         rc = main(["analyze", "shoe_last", "--station", "1", "--out", str(out)])
     except OSError:

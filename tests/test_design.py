@@ -15,7 +15,9 @@ import re
 import numpy as np
 import pytest
 
-from allocator import design, standards, synthesis
+from allocator.allocation import design
+from allocator.model import standards
+from allocator import synthesis
 from allocator.allocation import all_optima, brute_force
 from allocator.errors import AllocatorError, InfeasibleError
 from allocator.model import Machine, machine_from_dict

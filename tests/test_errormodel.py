@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from allocator import transforms as tf
+from allocator.kinematics import transforms as tf
 from allocator.errors import AllocatorError
 from allocator.model import Machine, machine_from_dict
 
@@ -309,7 +309,7 @@ def test_delta_mapping_unknown_missing_and_foreign_names(shoe_last):
 def test_batches_equal_single_evaluations(shoe_last, vmc, monkeypatch, tmp_path, path):
     if path == "casadi_vm":
         # Without a C compiler the batch falls back to CasADi's mapped VM (one warning).
-        from allocator import evaluate
+        from allocator.kinematics import evaluate
         from allocator.compiled import codegen
 
         monkeypatch.setattr(evaluate, "_CACHE", {})

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from allocator import montecarlo, synthesis
+from allocator.synthesis import montecarlo
+from allocator import synthesis
 from allocator.errors import AllocatorError
 from allocator.model import Machine, machine_from_dict
 

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from allocator import budget_vector, sigmas
-from allocator import sensitivity as se
+from allocator.analysis import sensitivity as se
 from allocator.errors import AllocatorError
 from allocator.model import Machine
-from allocator.tolerances import variances
+from allocator.model.tolerances import variances
 
 from .conftest import random_poses
 

@@ -20,9 +20,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from allocator import standards
+from allocator.model import standards
 from allocator.errors import StandardsError
-from allocator.standards import (
+from allocator.model.standards import (
     TABLES,
     grade_range,
     module_bands,
@@ -422,17 +422,18 @@ def test_numpy_scalars_are_accepted():
 
 def test_tables_load_from_a_zipped_package(tmp_path: Path):
     """The data are read through importlib.resources, so a zipped (non-editable) package works."""
-    pkg = Path(standards.__file__).parent
+    pkg = Path(standards.__file__).parents[1]
     archive = tmp_path / "allocator_only.zip"
     with zipfile.ZipFile(archive, "w") as zf:
         # A bare __init__ keeps this test independent of the rest of the package.
         zf.writestr("allocator/__init__.py", "")
         zf.write(pkg / "errors.py", "allocator/errors.py")
-        zf.write(pkg / "standards.py", "allocator/standards.py")
+        zf.writestr("allocator/model/__init__.py", "")
+        zf.write(pkg / "model" / "standards.py", "allocator/model/standards.py")
         for csv_file in sorted((pkg / "data").glob("*.csv")):
             zf.write(csv_file, f"allocator/data/{csv_file.name}")
     code = (
-        "import allocator.standards as s; "
+        "import allocator.model.standards as s; "
         "assert s.__file__.startswith(%r), s.__file__; "
         "print(s.tolerance_um('iso286', 65.0, 7), s.tolerance_um('gbt1184_B4', 0.5, 1))" % str(archive)
     )

@@ -20,7 +20,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from allocator import montecarlo, standards, synthesis
+from allocator.synthesis import montecarlo
+from allocator.model import standards
+from allocator import synthesis
 from allocator.errors import AllocatorError
 from allocator.model import Machine
 from allocator.prob import ball_probability

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from allocator import budget_vector
-from allocator import workspace as ws
+from allocator.analysis import workspace as ws
 from allocator.errors import AllocatorError
 from allocator.model import Machine
 
@@ -239,8 +239,8 @@ def test_random_poses_never_exceed_the_maximum(shoe_last: Machine, shoe_max: ws.
 def test_figures_write_png_files(shoe_last: Machine, shoe_max: ws.MaxErrorPose, tmp_path) -> None:
     import matplotlib
 
-    from allocator import figures as fg
-    from allocator import sensitivity as se
+    from allocator.report import figures as fg
+    from allocator.analysis import sensitivity as se
 
     sw_c = ws.sweep(shoe_last, 1, "c", np.arange(0.0, 360.0, 10.0), fixed={"z": 350.0, "x": 0.0})
     sw_z = ws.sweep(shoe_last, 1, "z", np.linspace(0, 350, 5), fixed={"x": 0.0, "c": 0.0})

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import design, figures_allocation, synthesis
+from allocator.allocation import design
+from allocator.report import figures_allocation
+from allocator import synthesis
 from ..allocation import best_probability_within_budget, pareto_front
 from ..errors import AllocatorError
 from .common import add_model, add_output, emit, load, parse_pose

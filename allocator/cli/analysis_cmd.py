@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..report.sections import pose_analysis, sensitivity_analysis, workspace_analysis
-from .. import workspace
+from allocator.analysis import workspace
 from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
 
 

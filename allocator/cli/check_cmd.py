@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..tolerances import tolerance_bands
+from allocator.model.tolerances import tolerance_bands
 from .common import add_model, add_output, emit, load
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import AllocatorError
-from ..io import to_json, write_json
+from allocator.report.io import to_json, write_json
 from ..model import Machine, load_model
 
 
@@ -55,7 +55,7 @@ def load(args: argparse.Namespace) -> Machine:
 
 def grades_from_args(machine: Machine, args: argparse.Namespace) -> str | dict[str, int]:
     """The scheme named by ``--scheme`` (default: the model's first) plus ``--grade`` overrides."""
-    from ..tolerances import resolve_grades
+    from allocator.model.tolerances import resolve_grades
 
     scheme = getattr(args, "scheme", None) or next(iter(machine.schemes))
     overrides = parse_grades(getattr(args, "grade", None))

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from .. import montecarlo, synthesis
+from allocator.synthesis import montecarlo
+from allocator import synthesis
 from ..errors import AllocatorError
-from ..tolerances import variances
+from allocator.model.tolerances import variances
 from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
 
 METHODS = ("exact", "mc", "paper", "qmc", "all")

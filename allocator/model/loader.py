@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 
 from ..errors import ModelError, StandardsError
-from ..transforms import ERROR_COMPONENTS, is_angular
+from allocator.kinematics.transforms import ERROR_COMPONENTS, is_angular
 from .machine import (
     JOINT_TYPES,
     SLOTS,
@@ -228,7 +228,7 @@ def _stations(top: Reader, machine: Machine) -> tuple[Station, ...]:
 
 
 def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]) -> dict[str, Component]:
-    from .. import standards
+    from allocator.model import standards
 
     on_chains = {
         p for st in stations for side in machine.chain(st) for j in side for p in j.parameter_names()

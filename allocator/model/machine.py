@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
-from ..transforms import ERROR_COMPONENTS
+from allocator.kinematics.transforms import ERROR_COMPONENTS
 
 if TYPE_CHECKING:
-    from ..errormodel import ErrorModel
+    from allocator.kinematics.errormodel import ErrorModel
 
 JOINT_TYPES = ("fixed", "prismatic", "revolute")
 SLOTS = ("pos", "mot")
@@ -250,7 +250,7 @@ class Machine:
 
     def error_model(self, station: str | int | Station = 1) -> "ErrorModel":
         """The symbolic error model of one station (built once, then cached)."""
-        from ..errormodel import ErrorModel
+        from allocator.kinematics.errormodel import ErrorModel
 
         st = self.station(station)
         if st.name not in self._models:

@@ -10,10 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from .. import design, figures, montecarlo, synthesis
+from allocator.allocation import design
+from allocator.report import figures
+from allocator.synthesis import montecarlo
+from allocator import synthesis
 from ..allocation import pareto_front
-from ..figures_allocation import pareto_figure
-from ..io import write_json, write_text
+from allocator.report.figures_allocation import pareto_figure
+from allocator.report.io import write_json, write_text
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper

@@ -6,9 +6,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from .. import figures, sensitivity, workspace
+from allocator.report import figures
+from allocator.analysis import sensitivity
+from allocator.analysis import workspace
 from ..model.machine import Machine
-from ..tolerances import budget_vector
+from allocator.model.tolerances import budget_vector
 
 
 @dataclass

@@ -12,10 +12,10 @@ from typing import Mapping
 
 import numpy as np
 
-from . import standards
-from .errors import AllocatorError
-from .model.machine import Component, Governs, Machine
-from .transforms import is_angular
+from allocator.model import standards
+from allocator.errors import AllocatorError
+from allocator.model.machine import Component, Governs, Machine
+from allocator.kinematics.transforms import is_angular
 
 DISTRIBUTIONS = ("normal", "uniform")
 

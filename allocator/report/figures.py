@@ -13,11 +13,11 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import AllocatorError
+from allocator.errors import AllocatorError
 
 if TYPE_CHECKING:
-    from .sensitivity import Convergence, Sensitivity, VarianceContributions
-    from .workspace import ErrorMap, StationComparison, Sweep
+    from allocator.analysis.sensitivity import Convergence, Sensitivity, VarianceContributions
+    from allocator.analysis.workspace import ErrorMap, StationComparison, Sweep
 
 _COLOURS = {"x": "tab:blue", "y": "tab:orange", "z": "tab:green", "v": "black"}
 _DPI = 150

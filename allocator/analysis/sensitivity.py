@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import AllocatorError
-from .evaluate import evaluate_batch
-from .tolerances import DISTRIBUTIONS, variances
-from .transforms import is_angular
-from .workspace import resolve_delta
+from allocator.errors import AllocatorError
+from allocator.kinematics.evaluate import evaluate_batch
+from allocator.model.tolerances import DISTRIBUTIONS, variances
+from allocator.kinematics.transforms import is_angular
+from allocator.analysis.workspace import resolve_delta
 
 if TYPE_CHECKING:
-    from .model.machine import Machine
+    from allocator.model.machine import Machine
 
 
 DEFAULT_LEVELS: tuple[tuple[int, ...], ...] = ((2, 2, 4), (4, 4, 8), (8, 8, 16), (12, 12, 24))

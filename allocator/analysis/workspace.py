@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 from scipy.optimize import minimize
 
-from .errors import AllocatorError
-from .tolerances import budget_vector
+from allocator.errors import AllocatorError
+from allocator.model.tolerances import budget_vector
 
 if TYPE_CHECKING:
-    from .errormodel import ErrorModel
-    from .model.machine import Machine
+    from allocator.kinematics.errormodel import ErrorModel
+    from allocator.model.machine import Machine
 
 COMPONENTS = ("x", "y", "z")
 """Names of the error-vector components (part frame)."""

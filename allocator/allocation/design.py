@@ -15,11 +15,12 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from . import montecarlo, synthesis
-from .allocation import AllocationProblem, AllocationResult, relax, solve
-from .errors import AllocatorError
-from .model.machine import Component, Machine
-from .tolerances import component_bands
+from allocator.synthesis import montecarlo
+from allocator import synthesis
+from allocator.allocation import AllocationProblem, AllocationResult, relax, solve
+from allocator.errors import AllocatorError
+from allocator.model.machine import Component, Machine
+from allocator.model.tolerances import component_bands
 
 Constraint = tuple[str, dict[str, float]]
 
@@ -35,7 +36,7 @@ def component_cost(component: Component, grade: int) -> float:
             f"component {component.name!r} has no cost model; allowed: add cost = {{ model = \"table\" | "
             "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... }} to its table in the model file"
         )
-    from . import standards
+    from allocator.model import standards
 
     rule = component.governs[0]
     t_um = standards.tolerance_um(rule.table, rule.size, grade, module_mm=rule.module)

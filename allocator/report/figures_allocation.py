@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from .io import save_figure
+from allocator.report.io import save_figure
 
 
 def pareto_figure(front: Sequence, schemes: Mapping[str, Mapping[str, float]], path: str | Path, *, radius: float) -> Path:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .compiled import BatchFunction
+from allocator.compiled import BatchFunction
 
 # id(fun) → (fun, compiled). Holding ``fun`` keeps its id from being reused by a later
 # Function while the entry exists.

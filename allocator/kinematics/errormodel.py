@@ -19,12 +19,12 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from . import transforms as tf
-from .errors import AllocatorError
-from .evaluate import evaluate_batch
+from allocator.kinematics import transforms as tf
+from allocator.errors import AllocatorError
+from allocator.kinematics.evaluate import evaluate_batch
 
 if TYPE_CHECKING:
-    from .model.machine import Joint, Machine, Station
+    from allocator.model.machine import Joint, Machine, Station
 
 
 def _joint_parts(joint: "Joint", q: ca.SX, variables: Sequence[str], delta: dict[str, ca.SX]):

@@ -21,11 +21,11 @@ from typing import Mapping
 import numpy as np
 from scipy import stats
 
-from .compiled import MonteCarloKernel, sobol_chunks
-from .errors import AllocatorError
-from .model.machine import Machine, Station
-from .prob import wilson_interval
-from .tolerances import resolve_grades, scales
+from allocator.compiled import MonteCarloKernel, sobol_chunks
+from allocator.errors import AllocatorError
+from allocator.model.machine import Machine, Station
+from allocator.prob import wilson_interval
+from allocator.model.tolerances import resolve_grades, scales
 
 METHODS = ("mc", "qmc", "paper")
 PAPER_SAMPLES = 827

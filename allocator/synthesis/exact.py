@@ -14,10 +14,10 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.optimize import minimize
 
-from .errors import AllocatorError
-from .model.machine import Machine, Station
-from .prob import ball_probability
-from .tolerances import resolve_grades, variances
+from allocator.errors import AllocatorError
+from allocator.model.machine import Machine, Station
+from allocator.prob import ball_probability
+from allocator.model.tolerances import resolve_grades, variances
 
 DEFAULT_RADIUS = 0.05
 """The paper's limit on the volumetric error, mm."""
@@ -107,7 +107,7 @@ class CriticalPose:
 
 def _grid(machine: Machine, counts: Sequence[int]) -> np.ndarray:
     """All grid poses (internal units), full-circle angles without a repeated end point."""
-    from .workspace import grid_axes, to_internal
+    from allocator.analysis.workspace import grid_axes, to_internal
 
     mesh = np.meshgrid(*grid_axes(machine, counts), indexing="ij")
     return to_internal(machine, np.stack([m.ravel() for m in mesh], axis=1))

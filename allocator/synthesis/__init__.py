@@ -1,0 +1,22 @@
+"""Accuracy synthesis: the probability that the error stays within a limit for a scheme.
+
+* :mod:`allocator.synthesis.exact` — exact first-order probability, covariance, critical pose.
+* :mod:`allocator.synthesis.montecarlo` — Monte Carlo on the nonlinear chain.
+
+The names of :mod:`allocator.synthesis.exact` are re-exported here, so
+``allocator.synthesis.probability(...)`` and ``allocator.synthesis.critical_pose(...)`` work.
+"""
+
+from allocator.synthesis.exact import (
+    DEFAULT_RADIUS,
+    CriticalPose,
+    covariance,
+    critical_pose,
+    probabilities_on_poses,
+    probability,
+)
+
+__all__ = [
+    "DEFAULT_RADIUS", "CriticalPose", "covariance", "critical_pose", "probabilities_on_poses",
+    "probability",
+]
