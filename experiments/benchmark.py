@@ -48,13 +48,16 @@ sys.path.insert(0, str(_HERE))
 
 from bench_mc_kernel import best_rate  # noqa: E402
 
-from allocator import design, load_model, montecarlo, sigmas, synthesis  # noqa: E402
+from allocator import load_model, sigmas  # noqa: E402
+from allocator.allocation import design
+from allocator.synthesis import montecarlo
+from allocator import synthesis
 from allocator.allocation import brute_force  # noqa: E402
 from allocator.compiled.batch import default_threads  # noqa: E402
-from allocator.errormodel import ErrorModel  # noqa: E402
+from allocator.kinematics.errormodel import ErrorModel  # noqa: E402
 from allocator.errors import AllocatorError  # noqa: E402
 from allocator.model.machine import Joint, Machine  # noqa: E402
-from allocator.tolerances import variances  # noqa: E402
+from allocator.model.tolerances import variances  # noqa: E402
 
 from allocator.prob import ball_probability  # noqa: E402
 

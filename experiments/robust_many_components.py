@@ -38,7 +38,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from allocator import design, synthesis  # noqa: E402
+from allocator.allocation import design  # noqa: E402
+from allocator import synthesis  # noqa: E402
 from allocator.errors import ModelError  # noqa: E402
 from allocator.model import Machine, machine_from_dict  # noqa: E402
 from allocator.model.loader import resolve_model_path  # noqa: E402
