@@ -3,7 +3,7 @@
 The main entry points::
 
     machine = allocator.load_model("shoe_last")        # or a path to your own TOML file
-    model = machine.error_model(station=1)
+    model = allocator.error_model(machine, station=1)
     model.error({"z": 350, "x": -150, "c": 198}, {"o-a1.pos.ay": 1e-5})
     model.jacobian({"z": 350, "x": -150, "c": 198})
     allocator.probability(machine, "way2", station=1, pose={"z": 350, "x": -150, "c": 300})
@@ -77,13 +77,14 @@ def __getattr__(name: str):
 
 from .allocation.design import allocate  # noqa: E402
 from .errors import AllocatorError, InfeasibleError, ModelError, SolverError, StandardsError  # noqa: E402
+from .kinematics.errormodel import ErrorModel, error_model  # noqa: E402
 from .model import Machine, load_model, machine_from_dict  # noqa: E402
 from .model.tolerances import budget_vector, sigmas, tolerance_bands  # noqa: E402
 from .synthesis import critical_pose, probability  # noqa: E402
 
 __all__ = [
-    "AllocatorError", "InfeasibleError", "Machine", "ModelError", "SolverError", "StandardsError",
-    "allocate", "budget_vector", "critical_pose", "load_model", "machine_from_dict", "probability",
+    "AllocatorError", "ErrorModel", "InfeasibleError", "Machine", "ModelError", "SolverError", "StandardsError",
+    "allocate", "budget_vector", "critical_pose", "error_model", "load_model", "machine_from_dict", "probability",
     "sigmas", "tolerance_bands",
 ]
 __version__ = "0.1.0"

@@ -60,6 +60,7 @@ from allocator.model.machine import Joint, Machine  # noqa: E402
 from allocator.model.tolerances import variances  # noqa: E402
 
 from allocator.prob import ball_probability  # noqa: E402
+from allocator.kinematics.errormodel import error_model  # noqa: E402
 
 RADIUS = 0.05
 TARGET = 0.667
@@ -229,7 +230,7 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
     """Samples/s of the five Monte Carlo paths at the primary scheme's critical pose of station 1."""
     crit = synthesis.critical_pose(machine, SCHEME, radius=RADIUS, stations=["1"])
     pose = crit.pose
-    model = machine.error_model("1")
+    model = error_model(machine, "1")
     sig = sigmas(machine, SCHEME)
     scale = np.array([sig[p] for p in model.parameters])
     n_par = len(model.parameters)
@@ -321,7 +322,7 @@ def mc_samples_for(p: float, half_width: float) -> int:
 
 def bench_exact_vs_mc(machine: Machine, pose: Mapping[str, float], *, repeats: int, batch: int, seed: int = 0) -> dict[str, Any]:
     """Time of one exact evaluation against Monte Carlo runs of the same accuracy."""
-    model = machine.error_model("1")
+    model = error_model(machine, "1")
     cov = synthesis.covariance(machine, SCHEME, station="1", pose=pose)
     p = float(ball_probability(cov, RADIUS))
     t_single = _best_per_call(lambda: ball_probability(cov, RADIUS), 2000, repeats)
@@ -385,7 +386,7 @@ def bench_robust(mc_samples: int) -> dict[str, Any]:
 
     machine = many_component_machine()
     for st in machine.stations:
-        machine.error_model(st)
+        error_model(machine, st)
     return run_robust(machine, mc_samples=mc_samples)
 
 
@@ -513,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     machine = load_model("shoe_last")
     for st in machine.stations:
-        machine.error_model(st)
+        error_model(machine, st)
 
     def section(name: str, label: str, run: Callable[[], dict[str, Any]]) -> None:
         print(f"[{label}] ...", file=sys.stderr, flush=True)

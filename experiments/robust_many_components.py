@@ -43,6 +43,7 @@ from allocator import synthesis  # noqa: E402
 from allocator.errors import ModelError  # noqa: E402
 from allocator.model import Machine, machine_from_dict  # noqa: E402
 from allocator.model.loader import resolve_model_path  # noqa: E402
+from allocator.kinematics.errormodel import error_model  # noqa: E402
 
 PER_STATION = ("cutter support", "worm gear", "reducer housing")
 """Components of the reference model that are split into one copy per station."""
@@ -239,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     machine = many_component_machine()
     # The error models are built once per machine; build them outside the timed solve.
     for st in machine.stations:
-        machine.error_model(st)
+        error_model(machine, st)
     ref = synthesis.critical_pose(machine, "primary", radius=RADIUS)
     print(f"primary scheme on the variant: worst station {ref.station}, P = {ref.probability:.5f}")
     if args.profile:

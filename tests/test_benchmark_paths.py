@@ -22,6 +22,7 @@ from allocator import sigmas
 from allocator.allocation import design
 from allocator import synthesis
 from allocator.model import Machine, machine_from_dict
+from allocator.kinematics.errormodel import error_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
@@ -43,7 +44,7 @@ def _check_stack_against_model(machine: Machine, seed: int, n_poses: int = 4, n_
     rng = np.random.default_rng(seed)
     worst = 0.0
     for st in machine.stations:
-        model = machine.error_model(st)
+        model = error_model(machine, st)
         for q in random_poses(machine, rng, n_poses):
             # Draws up to 10σ make the nonlinear (second-order) terms visible too.
             delta = _draws(machine, model, rng, n_draws, inflate=10.0)
@@ -80,7 +81,7 @@ def test_numpy_stack_equals_error_model_with_tilted_frames_and_axes(shoe_last_di
 
 
 def test_numpy_stack_nominal_point_is_the_model_nominal_point(shoe_last: Machine) -> None:
-    model = shoe_last.error_model(3)
+    model = error_model(shoe_last, 3)
     q = random_poses(shoe_last, np.random.default_rng(5), 1)[0]
     point = benchmark.homogeneous_points(model, q, np.zeros((1, len(model.parameters))))[0]
     assert np.max(np.abs(point - model.nominal_point(q))) <= 1e-10

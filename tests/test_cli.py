@@ -25,6 +25,7 @@ import pytest
 import allocator.report.io
 from allocator.cli import main
 from allocator.model import Machine, builtin_models
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import parsed_model, random_poses
 from .test_design import hand_cost
@@ -113,7 +114,7 @@ def test_analyze_at_a_pose(capsys: pytest.CaptureFixture, shoe_last: Machine) ->
     assert data["pose"] == POSE
     err = np.array([data["error"][c] for c in "xyz"])
     assert data["volumetric_error"] == pytest.approx(np.linalg.norm(err), rel=1e-12)
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     # The error is the exact chain at the budget vector built by hand from the TOML.
     want = model.error(POSE, budget_vector_by_hand(shoe_last))
     np.testing.assert_allclose(err, want, rtol=1e-12, atol=1e-15)
@@ -135,7 +136,7 @@ def test_analyze_workspace_writes_figures_and_replaces_json_whole(capsys: pytest
     assert json.loads(stale.read_text(encoding="utf-8")) == data
     mp = data["max_pose"]
     assert mp["station"] == "1" and set(mp["pose"]) == {"z", "x", "c"}
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     delta = budget_vector_by_hand(shoe_last)
     assert mp["value"] == pytest.approx(np.linalg.norm(model.error(mp["pose"], delta)), rel=1e-9)
     # Nothing on a random sample of poses exceeds the reported maximum.
@@ -163,7 +164,7 @@ def test_analyze_all_stations_names_max_pose(capsys: pytest.CaptureFixture, shoe
     delta = budget_vector_by_hand(shoe_last)
     rng = np.random.default_rng(1)
     for st in shoe_last.stations:
-        model = shoe_last.error_model(st)
+        model = error_model(shoe_last, st)
         e = model.errors(random_poses(shoe_last, rng, 150), model.delta_vector(delta))
         assert np.linalg.norm(e, axis=1).max() <= mp["value"] * (1 + 1e-9), st.name
 
@@ -175,7 +176,7 @@ def test_sensitivity_variance_shares(capsys: pytest.CaptureFixture, shoe_last: M
     vc = data["variance_contributions"]
     grades = dict(scheme_grades("primary"), **{"cutter support": 5})
     assert vc["scheme"] == grades
-    model = shoe_last.error_model(2)
+    model = error_model(shoe_last, 2)
     jac = model.jacobian(POSE)
     var = standard_variances(shoe_last, grades)
     share = {p: var[p] * float(jac[:, k] @ jac[:, k]) for k, p in enumerate(model.parameters)}

@@ -21,6 +21,7 @@ from allocator import synthesis
 from allocator.allocation import all_optima, brute_force
 from allocator.errors import AllocatorError, InfeasibleError
 from allocator.model import Machine, machine_from_dict
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import parsed_model
 from .test_synthesis import (
@@ -169,7 +170,7 @@ def test_unreachable_target_names_best_probability(shoe_last: Machine) -> None:
 def test_build_problem_tables_match_standards(shoe_last: Machine) -> None:
     constraints = [("1", {"z": 350.0, "x": -150.0, "c": 198.0}), ("5", {"z": 100.0, "x": -30.0, "c": 10.0})]
     problem = design.build_problem(shoe_last, constraints, target=0.7, radius=0.04)
-    used = set(shoe_last.error_model(1).parameters) | set(shoe_last.error_model(5).parameters)
+    used = set(error_model(shoe_last, 1).parameters) | set(error_model(shoe_last, 5).parameters)
     assert set(problem.parameters) == used and len(problem.parameters) == len(used)
     assert problem.components == tuple(shoe_last.components)
     assert problem.radius == 0.04 and problem.target == 0.7
@@ -185,7 +186,7 @@ def test_build_problem_tables_match_standards(shoe_last: Machine) -> None:
                 assert problem.variances[j][gi, col[p]] == pytest.approx(want, rel=1e-12, abs=0.0), (comp, g, p)
             assert problem.costs[j][gi] == pytest.approx(hand_cost(comp, g), rel=1e-12)
     for i, (st, pose) in enumerate(constraints):
-        model = shoe_last.error_model(st)
+        model = error_model(shoe_last, st)
         jac = model.jacobian(pose)
         for k, p in enumerate(model.parameters):
             np.testing.assert_array_equal(problem.jacobians[i][:, col[p]], jac[:, k])

@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 from allocator.kinematics import transforms as tf
 from allocator.errors import AllocatorError
 from allocator.model import Machine, machine_from_dict
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import parsed_model, random_poses
 
@@ -28,7 +29,7 @@ COMPONENTS = ("ex", "ey", "ez", "ax", "ay", "az")
 
 
 def _all_models(shoe_last: Machine, vmc: Machine):
-    return [shoe_last.error_model(s.name) for s in shoe_last.stations] + [vmc.error_model()]
+    return [error_model(shoe_last, s.name) for s in shoe_last.stations] + [error_model(vmc)]
 
 
 def _random_delta(rng: np.random.Generator, names, linear: float, angular: float) -> np.ndarray:
@@ -170,7 +171,7 @@ def test_exact_error_matches_independent_numpy_chain(shoe_last, vmc, model_name,
     data = parsed_model(model_name)
     machine = shoe_last if model_name == "shoe_last" else vmc
     station = data["stations"][station_index]
-    model = machine.error_model(station.get("name", str(station_index + 1)))
+    model = error_model(machine, station.get("name", str(station_index + 1)))
     rng = np.random.default_rng(1000 + station_index)
     for linear, angular in [(0.02, 1e-4), (1.0, 0.1)]:
         for _ in range(4):
@@ -238,7 +239,7 @@ def test_error_invariant_under_rigid_motion_of_whole_machine(shoe_last, vmc, mod
     moved = machine_from_dict((_moved_by_world if how == "world" else _moved_children)(data, rot, trans))
     assert moved.parameters == machine.parameters
     for station in machine.stations:
-        ref, new = machine.error_model(station.name), moved.error_model(station.name)
+        ref, new = error_model(machine, station.name), error_model(moved, station.name)
         assert new.parameters == ref.parameters
         for q in random_poses(machine, rng, 3):
             d = _random_delta(rng, ref.parameters, 0.05, 2e-4)
@@ -275,7 +276,7 @@ def test_parameter_names_follow_the_rule_from_the_file(shoe_last, vmc, model_nam
 def test_shoe_last_chains_have_24_parameters_and_share_the_slides(shoe_last):
     sets = []
     for st in shoe_last.stations:
-        model = shoe_last.error_model(st.name)
+        model = error_model(shoe_last, st.name)
         assert len(model.parameters) == 24 == len(set(model.parameters))
         sets.append(set(model.parameters))
     shared = set.intersection(*sets)
@@ -287,7 +288,7 @@ def test_shoe_last_chains_have_24_parameters_and_share_the_slides(shoe_last):
 
 
 def test_delta_mapping_unknown_missing_and_foreign_names(shoe_last):
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     q = np.array([200.0, -80.0, 1.3])
     with pytest.raises(AllocatorError, match="unknown parameter 'o-a1.pos.bx'"):
         model.error(q, {"o-a1.pos.bx": 1e-3})
@@ -317,11 +318,11 @@ def test_batches_equal_single_evaluations(shoe_last, vmc, monkeypatch, tmp_path,
         monkeypatch.setenv("ALLOCATOR_CACHE_DIR", str(tmp_path / "cache"))
         monkeypatch.setattr(codegen, "_fallback_warned", False)
         with pytest.warns(codegen.CompilerFallbackWarning):
-            model = shoe_last.error_model(1)
+            model = error_model(shoe_last, 1)
             model.errors(random_poses(shoe_last, np.random.default_rng(0), 2), np.zeros(len(model.parameters)))
         assert not evaluate.compiled(model.f_error).compiled
     rng = np.random.default_rng(5)
-    for model in [shoe_last.error_model(1), shoe_last.error_model(4), vmc.error_model()]:
+    for model in [error_model(shoe_last, 1), error_model(shoe_last, 4), error_model(vmc)]:
         n = len(model.parameters)
         poses = random_poses(model.machine, rng, 7)
         shared = _random_delta(rng, model.parameters, 0.05, 1e-3)
@@ -337,7 +338,7 @@ def test_batches_equal_single_evaluations(shoe_last, vmc, monkeypatch, tmp_path,
 
 
 def test_pose_mapping_is_in_model_units(shoe_last):
-    model = shoe_last.error_model(2)
+    model = error_model(shoe_last, 2)
     pose = {"z": 123.0, "x": -45.0, "c": 210.0}
     internal = np.array([123.0, -45.0, math.radians(210.0)])
     np.testing.assert_array_equal(model.pose_vector(pose), internal)

@@ -47,3 +47,17 @@ def test_unknown_attribute_is_an_attribute_error() -> None:
 
     with pytest.raises(AttributeError, match="no_such_module"):
         allocator.no_such_module  # noqa: B018
+
+
+
+def test_the_model_package_does_not_import_the_error_model() -> None:
+    """model/ sits upstream of kinematics/: a machine does not build its own error model."""
+    import ast
+    from pathlib import Path
+
+    import allocator.model
+
+    for path in Path(allocator.model.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                assert "errormodel" not in (node.module or ""), path.name

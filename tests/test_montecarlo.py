@@ -21,6 +21,7 @@ from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.errors import AllocatorError
 from allocator.model import Machine, machine_from_dict
+from allocator.kinematics.errormodel import error_model
 
 from .test_synthesis import SCHEMES, scheme_grades, standard_bands
 
@@ -36,7 +37,7 @@ def binomial_half_width(p: float, n: int, z: float = Z999) -> float:
 def independent_fraction(machine: Machine, grades: Mapping[str, int], station: str, pose: Mapping[str, float],
                          radius: float, n: int, seed: int, distribution: str) -> float:
     """Fraction of numpy draws of δ with ‖e(q, δ)‖ ≤ r on the exact batch model."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     bands = standard_bands(machine, grades)
     t = np.array([bands[p] for p in model.parameters])
     rng = np.random.default_rng(seed)
@@ -131,7 +132,7 @@ def test_same_seed_same_result_with_or_without_progress(shoe_last: Machine, caps
 
 def test_sample_errors_is_seeded_and_exact(shoe_last: Machine) -> None:
     grades = scheme_grades("primary")
-    model = shoe_last.error_model(4)
+    model = error_model(shoe_last, 4)
     deltas, ev = montecarlo.sample_errors(shoe_last, "primary", station=4, pose=POSE, samples=50_000, seed=9)
     again, ev2 = montecarlo.sample_errors(shoe_last, "primary", station=4, pose=POSE, samples=50_000, seed=9)
     other, _ = montecarlo.sample_errors(shoe_last, "primary", station=4, pose=POSE, samples=50_000, seed=10)
@@ -216,7 +217,7 @@ def test_machine_yield_against_per_station_and_independent_draws(shoe_last: Mach
     ok = np.ones(m, dtype=bool)
     q = np.tile(shoe_last.pose_vector(pose), (m, 1))
     for s in shoe_last.stations:
-        model = shoe_last.error_model(s)
+        model = error_model(shoe_last, s)
         e = model.errors(q, draws[:, [col[p] for p in model.parameters]])
         ok &= np.einsum("ij,ij->i", e, e) <= 0.05**2
     ref = float(ok.mean())
@@ -243,5 +244,5 @@ def test_kernel_cache_does_not_serve_another_machine(shoe_last_dict: dict, monke
     for machine in (a, b):
         kernel = montecarlo.kernel_for(machine, "1", POSE)
         got = kernel.count(delta, radius=1.0, return_values=True).values[0]
-        want = np.linalg.norm(machine.error_model(1).error(POSE, delta[0]))
+        want = np.linalg.norm(error_model(machine, 1).error(POSE, delta[0]))
         assert got == pytest.approx(want, rel=1e-12), machine.source

@@ -19,6 +19,7 @@ from allocator.analysis import sensitivity as se
 from allocator.errors import AllocatorError
 from allocator.model import Machine
 from allocator.model.tolerances import variances
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import random_poses
 
@@ -64,7 +65,7 @@ def test_gauss_legendre_rejects_bad_input() -> None:
 
 def _fd_ev_gradient(machine: Machine, station: str, q: np.ndarray, dvec: np.ndarray) -> np.ndarray:
     """Central differences of e_v in δ, every row of q at once; (N, n)."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     n = len(dvec)
     out = np.empty((len(q), n))
     for k in range(n):
@@ -78,7 +79,7 @@ def _fd_ev_gradient(machine: Machine, station: str, q: np.ndarray, dvec: np.ndar
 
 def test_eq6_against_monte_carlo_over_uniform_poses(shoe_last: Machine) -> None:
     sens = se.workspace_sensitivity(shoe_last, 1, nodes=(12, 12, 24))
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     dvec = model.delta_vector(budget_vector(shoe_last))
     q = random_poses(shoe_last, np.random.default_rng(2024), 40_000)
     grad = _fd_ev_gradient(shoe_last, "1", q, dvec)
@@ -92,7 +93,7 @@ def test_eq6_against_monte_carlo_over_uniform_poses(shoe_last: Machine) -> None:
 def test_eq6_integrand_is_the_exact_gradient(shoe_last: Machine) -> None:
     rng = np.random.default_rng(5)
     q = random_poses(shoe_last, rng, 20)
-    model = shoe_last.error_model(3)
+    model = error_model(shoe_last, 3)
     dvec = model.delta_vector(budget_vector(shoe_last))
     ev, grad = se.ev_gradients(shoe_last, 3, q)
     assert ev == pytest.approx(np.linalg.norm(model.errors(q, dvec), axis=1), rel=1e-13)
@@ -112,7 +113,7 @@ def test_convergence_shrinks_and_reaches_a_finer_rule(shoe_last: Machine) -> Non
 
 def test_eq6_split_and_ranking(shoe_last: Machine) -> None:
     sens = se.workspace_sensitivity(shoe_last, 2, nodes=(4, 4, 8))
-    model = shoe_last.error_model(2)
+    model = error_model(shoe_last, 2)
     assert set(sens.linear) | set(sens.angular) == set(model.parameters)
     assert not set(sens.linear) & set(sens.angular)
     assert all(p.rsplit(".", 1)[-1] in ("ax", "ay", "az") for p in sens.angular)
@@ -135,7 +136,7 @@ def test_zero_error_vector_is_rejected(shoe_last: Machine) -> None:
 
 def _fd_jacobian(machine: Machine, station: str, pose) -> np.ndarray:
     """∂e/∂δ at δ = 0 by central differences of the exact error, (3, n)."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     n = len(model.parameters)
     h = 1e-7
     cols = []
@@ -148,7 +149,7 @@ def _fd_jacobian(machine: Machine, station: str, pose) -> np.ndarray:
 
 def test_local_sensitivity_against_finite_differences(shoe_last: Machine) -> None:
     loc = se.local_sensitivity(shoe_last, 1, POSE)
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     dvec = model.delta_vector(budget_vector(shoe_last))
     fd = _fd_ev_gradient(shoe_last, "1", shoe_last.pose_vector(POSE)[None, :], dvec)[0]
     assert [loc.gradient[p] for p in model.parameters] == pytest.approx(fd, rel=1e-5, abs=1e-6)
@@ -159,7 +160,7 @@ def test_local_sensitivity_against_finite_differences(shoe_last: Machine) -> Non
 
 def test_variance_contributions_against_the_covariance(shoe_last: Machine) -> None:
     vc = se.variance_contributions(shoe_last, 1, POSE, "primary")
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     jac = _fd_jacobian(shoe_last, "1", POSE)
     sig = sigmas(shoe_last, "primary")
     s2 = np.array([sig[p] ** 2 for p in model.parameters])
@@ -182,7 +183,7 @@ def test_variance_contributions_uniform_and_monte_carlo(shoe_last: Machine) -> N
     uniform = se.variance_contributions(shoe_last, 4, POSE, "way1", distribution="uniform")
     assert uniform.by_parameter == pytest.approx(normal.by_parameter, rel=1e-12, abs=1e-14)
     assert uniform.total == pytest.approx(3.0 * normal.total, rel=1e-12)
-    model = shoe_last.error_model(4)
+    model = error_model(shoe_last, 4)
     var = variances(shoe_last, "way1")
     sd = np.sqrt([var[p] for p in model.parameters])
     rng = np.random.default_rng(99)

@@ -26,6 +26,7 @@ from allocator import synthesis
 from allocator.errors import AllocatorError
 from allocator.model import Machine
 from allocator.prob import ball_probability
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import parsed_model, random_poses
 
@@ -71,7 +72,7 @@ def standard_variances(machine: Machine, grades: Mapping[str, int], distribution
 def independent_covariance(machine: Machine, grades: Mapping[str, int], station: str, pose: Mapping[str, float],
                            distribution: str = "normal") -> np.ndarray:
     """Σ = Σ_k σ_k² J_k J_kᵀ, summed column by column."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     jac = model.jacobian(pose)
     var = standard_variances(machine, grades, distribution)
     cov = np.zeros((3, 3))
@@ -218,7 +219,7 @@ def test_probability_rejects_bad_radius(shoe_last: Machine) -> None:
 
 def grid_minimum(machine: Machine, grades: Mapping[str, int], station: str, poses: np.ndarray,
                  radius: float, model_file: str = "shoe_last") -> tuple[float, np.ndarray]:
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     var = standard_variances(machine, grades, model=model_file)
     sig2 = np.array([var[p] for p in model.parameters])
     jac = model.jacobians(poses)
@@ -263,7 +264,7 @@ def test_critical_pose_on_the_vmc(vmc: Machine) -> None:
     poses = dense_grid(vmc, (17, 11, 13))
     grid_min = min(grid_minimum(vmc, grades, s.name, poses, 0.02, "vmc_3axis")[0] for s in vmc.stations)
     assert crit.probability <= grid_min + 1e-9
-    model = vmc.error_model(crit.station)
+    model = error_model(vmc, crit.station)
     var = standard_variances(vmc, grades, model="vmc_3axis")
     jac = model.jacobian(crit.pose)
     cov = (jac * np.array([var[p] for p in model.parameters])) @ jac.T

@@ -46,6 +46,7 @@ import numpy as np
 import pytest
 
 from .conftest import parsed_model, random_poses
+from allocator.kinematics.errormodel import error_model
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +115,7 @@ def _poses(vmc) -> np.ndarray:
 
 
 def test_all_21_columns_equal_the_closed_form(vmc, geometry):
-    model = vmc.error_model("spindle")
+    model = error_model(vmc, "spindle")
     assert model.variables == ("x", "y", "z")
     for q in _poses(vmc):
         expected = closed_form_jacobian(*q, geometry)
@@ -125,7 +126,7 @@ def test_all_21_columns_equal_the_closed_form(vmc, geometry):
 
 
 def test_nominal_tool_point_is_the_derived_one(vmc, geometry):
-    model = vmc.error_model("spindle")
+    model = error_model(vmc, "spindle")
     H, L, T = geometry["H"], geometry["L"], geometry["T"]
     for x, y, z in _poses(vmc):
         np.testing.assert_allclose(model.nominal_point([x, y, z]), [x + L, y, H + z - T], rtol=0, atol=1e-12)
@@ -133,7 +134,7 @@ def test_nominal_tool_point_is_the_derived_one(vmc, geometry):
 
 def test_exact_error_of_grade_sized_errors_is_the_closed_form_to_second_order(vmc, geometry):
     """With every error at its 3σ value the exact chain departs from e = Σ δ + ε × r by O(ε·δ)."""
-    model = vmc.error_model("spindle")
+    model = error_model(vmc, "spindle")
     rng = np.random.default_rng(4)
     budget = np.array([1e-2 if n.rsplit(".", 1)[1].startswith("e") else 2e-5 for n in model.parameters])
     for q in _poses(vmc):

@@ -16,13 +16,14 @@ from allocator import budget_vector
 from allocator.analysis import workspace as ws
 from allocator.errors import AllocatorError
 from allocator.model import Machine
+from allocator.kinematics.errormodel import error_model
 
 from .conftest import random_poses
 
 
 def _dense_best(machine: Machine, station: str, counts: tuple[int, ...], delta=None) -> float:
     """Largest e_v on a grid built here (ends included, full turns included twice)."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     b = machine.bounds_internal()
     axes = [np.linspace(lo, hi, n) for (lo, hi), n in zip(b, counts)]
     pts = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
@@ -31,7 +32,7 @@ def _dense_best(machine: Machine, station: str, counts: tuple[int, ...], delta=N
 
 
 def _ev_at(machine: Machine, station: str, pose, delta=None) -> float:
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     return float(np.linalg.norm(model.error(pose, budget_vector(machine) if delta is None else delta)))
 
 
@@ -54,7 +55,7 @@ def test_max_error_pose_not_beaten_by_dense_grids(shoe_last: Machine, shoe_max: 
 def test_max_error_pose_value_reevaluated(shoe_last: Machine, shoe_max: ws.MaxErrorPose) -> None:
     again = _ev_at(shoe_last, shoe_max.station, shoe_max.pose)
     assert again == pytest.approx(shoe_max.value, rel=1e-12)
-    model = shoe_last.error_model(shoe_max.station)
+    model = error_model(shoe_last, shoe_max.station)
     err = model.error(shoe_max.pose, budget_vector(shoe_last))
     assert [shoe_max.error[k] for k in "xyz"] == pytest.approx(err.tolist(), rel=1e-12)
     for name, value in shoe_max.pose.items():
@@ -68,7 +69,7 @@ def test_max_error_pose_value_reevaluated(shoe_last: Machine, shoe_max: ws.MaxEr
 def test_max_error_pose_is_a_local_maximum(shoe_last: Machine, shoe_max: ws.MaxErrorPose) -> None:
     # No feasible nearby pose is better (box constraints respected, c periodic).
     rng = np.random.default_rng(7)
-    model = shoe_last.error_model(shoe_max.station)
+    model = error_model(shoe_last, shoe_max.station)
     q0 = shoe_last.pose_vector(shoe_max.pose)
     b = shoe_last.bounds_internal()
     steps = rng.normal(size=(400, 3)) * np.array([0.5, 0.5, 0.005])
@@ -81,7 +82,7 @@ def test_max_error_pose_across_the_angle_seam(shoe_last: Machine) -> None:
     # Turn the run-out of last 1 so that the maximum over c sits a few degrees below
     # 360° and the best start is c = 0: a search bounded to [0, 2π] stops at c = 0, the
     # periodic one has to cross the seam.
-    model = shoe_last.error_model(1)
+    model = error_model(shoe_last, 1)
     base = dict(budget_vector(shoe_last))
     radius = np.hypot(base["o-b1.mot.ex"], base["o-b1.mot.ey"])
     angles = np.arange(3600) / 10
@@ -114,7 +115,7 @@ def test_refinement_gradient_matches_finite_differences(shoe_last: Machine) -> N
     rng = np.random.default_rng(3)
     b = shoe_last.bounds_internal()
     for station in ("1", "4"):
-        model = shoe_last.error_model(station)
+        model = error_model(shoe_last, station)
         dvec = model.delta_vector(budget_vector(shoe_last))
         obj = ws._Objective(model, dvec, b[:, 0], b[:, 1])
         for u in rng.uniform(0.05, 0.95, size=(5, 3)):
@@ -154,7 +155,7 @@ def test_xy_errors_are_sinusoidal_in_the_part_angle(shoe_last: Machine, station:
 def test_sweep_matches_single_pose_evaluations(shoe_last: Machine) -> None:
     values = np.array([0.0, 50.0, 175.5, 350.0])
     sw = ws.sweep(shoe_last, 2, "z", values, fixed={"x": -40.0, "c": 123.0})
-    model = shoe_last.error_model(2)
+    model = error_model(shoe_last, 2)
     for i, z in enumerate(values):
         e = model.error({"z": z, "x": -40.0, "c": 123.0}, budget_vector(shoe_last))
         assert sw.errors[i] == pytest.approx(e, rel=1e-12, abs=1e-15)
@@ -173,7 +174,7 @@ def test_sweep_defaults_hold_the_max_error_pose(shoe_last: Machine) -> None:
 def test_error_map_nodes_match_single_poses(shoe_last: Machine) -> None:
     emap = ws.error_map(shoe_last, 3, "z", "c", n=(7, 9), fixed={"x": -100.0})
     assert emap.ev.shape == (7, 9)
-    model = shoe_last.error_model(3)
+    model = error_model(shoe_last, 3)
     for i, j in [(0, 0), (6, 8), (3, 2), (1, 7)]:
         pose = {"z": emap.values_a[i], "x": -100.0, "c": emap.values_b[j]}
         assert emap.ev[i, j] == pytest.approx(np.linalg.norm(model.error(pose, budget_vector(shoe_last))), rel=1e-12)
@@ -188,7 +189,7 @@ def test_compare_stations_against_a_pose_by_pose_loop(shoe_last: Machine) -> Non
     cs = np.arange(5) * 72.0  # a full turn: 5 distinct angles
     budget = budget_vector(shoe_last)
     for st in shoe_last.stations:
-        model = shoe_last.error_model(st.name)
+        model = error_model(shoe_last, st.name)
         errs = np.array([model.error({"z": z, "x": x, "c": c}, budget) for z in zs for x in xs for c in cs])
         expect = {"x": np.abs(errs[:, 0]).max(), "y": np.abs(errs[:, 1]).max(), "z": np.abs(errs[:, 2]).max(),
                   "v": np.linalg.norm(errs, axis=1).max()}
@@ -221,7 +222,7 @@ def test_bad_inputs_raise(shoe_last: Machine) -> None:
         ws.compare_stations(shoe_last, grid=(4, 4))
     with pytest.raises(AllocatorError, match=">= 2"):
         ws.max_error_pose(shoe_last, grid=(4, 1, 4))
-    with pytest.raises(AllocatorError, match="unknown station"):
+    with pytest.raises(AllocatorError, match="station: found '9'"):
         ws.max_error_pose(shoe_last, stations=["9"])
     with pytest.raises(AllocatorError, match="two different"):
         ws.error_map(shoe_last, 1, "z", "z")
@@ -231,7 +232,7 @@ def test_random_poses_never_exceed_the_maximum(shoe_last: Machine, shoe_max: ws.
     rng = np.random.default_rng(11)
     q = random_poses(shoe_last, rng, 50_000)
     for st in shoe_last.stations:
-        model = shoe_last.error_model(st.name)
+        model = error_model(shoe_last, st.name)
         ev = np.linalg.norm(model.errors(q, model.delta_vector(budget_vector(shoe_last))), axis=1)
         assert ev.max() <= shoe_max.value + 1e-12
 

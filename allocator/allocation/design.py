@@ -21,6 +21,7 @@ from allocator.allocation import AllocationProblem, AllocationResult, relax, sol
 from allocator.errors import AllocatorError
 from allocator.model.machine import Component, Machine
 from allocator.model.tolerances import component_bands
+from allocator.kinematics.errormodel import error_model
 
 Constraint = tuple[str, dict[str, float]]
 
@@ -71,7 +72,7 @@ def build_problem(
     """
     if not constraints:
         raise AllocatorError("allocation: no constraints; allowed: at least one (station, pose)")
-    used = {p for st, _ in constraints for p in machine.error_model(st).parameters}
+    used = {p for st, _ in constraints for p in error_model(machine, st).parameters}
     parameters = tuple(p for p in machine.parameters if p in used)
     index = {p: i for i, p in enumerate(parameters)}
     names = tuple(machine.components)
@@ -96,7 +97,7 @@ def build_problem(
         costs.append(np.array([component_cost(comp, g) for g in cand[c]]))
     jacs = np.zeros((len(constraints), 3, len(parameters)))
     for i, (st, pose) in enumerate(constraints):
-        model = machine.error_model(st)
+        model = error_model(machine, st)
         cols = [index[p] for p in model.parameters]
         jacs[i][:, cols] = model.jacobian(pose)
     return AllocationProblem(

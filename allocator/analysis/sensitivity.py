@@ -26,6 +26,7 @@ from allocator.kinematics.evaluate import evaluate_batch
 from allocator.model.tolerances import DISTRIBUTIONS, variances
 from allocator.kinematics.transforms import is_angular
 from allocator.analysis.workspace import resolve_delta
+from allocator.kinematics.errormodel import error_model
 
 if TYPE_CHECKING:
     from allocator.model.machine import Machine
@@ -121,7 +122,7 @@ def ev_gradients(machine: "Machine", station: str | int, poses_internal: np.ndar
     ev : ndarray, shape (N,)
     grad : ndarray, shape (N, n_parameters)
     """
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     dvec = resolve_delta(model, delta)
     ev, _, grad = evaluate_batch(model.f_ev_and_gradients, np.atleast_2d(poses_internal), dvec)
     ev = ev.ravel()
@@ -210,7 +211,7 @@ def workspace_sensitivity(
     Sensitivity
     """
     counts = _nodes(machine, nodes)
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     points, weights = gauss_legendre_box(machine.bounds_internal(), counts)
     ev, grad = ev_gradients(machine, station, points, delta)
     w = weights / weights.sum()
@@ -324,7 +325,7 @@ def local_sensitivity(
 
     ``pose`` is a model-unit mapping (mm, deg) or an internal vector (mm, rad).
     """
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     q = _pose_internal(machine, pose)
     ev, grad = ev_gradients(machine, station, q[None, :], delta)
     norms = np.linalg.norm(model.jacobian(q), axis=0)
@@ -401,7 +402,7 @@ def variance_contributions(
     """
     if distribution not in DISTRIBUTIONS:
         raise AllocatorError(f"distribution {distribution!r}; allowed: {', '.join(DISTRIBUTIONS)}")
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     q = _pose_internal(machine, pose)
     var_all = variances(machine, scheme, distribution)
     ungoverned = [p for p in model.parameters if p not in var_all]

@@ -24,6 +24,7 @@ from scipy.optimize import minimize
 
 from allocator.errors import AllocatorError
 from allocator.model.tolerances import budget_vector
+from allocator.kinematics.errormodel import error_model
 
 if TYPE_CHECKING:
     from allocator.kinematics.errormodel import ErrorModel
@@ -250,7 +251,7 @@ def sweep(
     Sweep
     """
     _check_variable(machine, variable)
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     name = model.station.name
     var = machine.variables[variable]
     if values is None:
@@ -328,7 +329,7 @@ def error_map(
         raise AllocatorError(f"error_map: var_a and var_b are both {var_a!r}; allowed: two different variables")
     if len(n) != 2 or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2 for k in n):
         raise AllocatorError(f"error_map: n = {n!r}; allowed: two integer counts >= 2")
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     name = model.station.name
     a = np.linspace(machine.variables[var_a].lower, machine.variables[var_a].upper, int(n[0]))
     b = np.linspace(machine.variables[var_b].lower, machine.variables[var_b].upper, int(n[1]))
@@ -419,7 +420,7 @@ def compare_stations(
     maxima: dict[str, dict[str, float]] = {}
     argmax: dict[str, dict[str, float]] = {}
     for name in station_names(machine, stations):
-        model = machine.error_model(name)
+        model = error_model(machine, name)
         err = model.errors(internal, resolve_delta(model, delta))
         ev = np.linalg.norm(err, axis=1)
         absmax = np.abs(err).max(axis=0)
@@ -566,7 +567,7 @@ def max_error_pose(
     grid_best: dict[str, Any] = {"value": -np.inf}
     best: tuple[str, np.ndarray, float] | None = None
     for name in station_names(machine, stations):
-        model = machine.error_model(name)
+        model = error_model(machine, name)
         dvec = resolve_delta(model, delta)
         ev = np.linalg.norm(model.errors(points_internal, dvec), axis=1)
         order = np.argsort(ev)[::-1][: int(starts)]
@@ -581,7 +582,7 @@ def max_error_pose(
         if best is None or st_v > best[2]:
             best = (name, st_q, st_v)
     name, q, value = best  # type: ignore[misc]  # station_names never returns an empty list
-    model = machine.error_model(name)
+    model = error_model(machine, name)
     err = model.error(q, resolve_delta(model, delta))
     return MaxErrorPose(
         station=name,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from allocator.model.tolerances import tolerance_bands
+from allocator.kinematics.errormodel import error_model
 from .common import add_model, add_output, emit, load
 
 
@@ -32,7 +33,7 @@ def summary(machine) -> dict:
         },
         "bodies": {j.child: {"parent": j.parent, "joint": j.type, "variable": j.variable} for j in machine.joints.values()},
         "stations": {
-            s.name: {"part": s.part, "tool": s.tool, "parameters": len(machine.error_model(s).parameters)}
+            s.name: {"part": s.part, "tool": s.tool, "parameters": len(error_model(machine, s).parameters)}
             for s in machine.stations
         },
         "parameters": len(machine.parameters),

@@ -13,6 +13,7 @@ first-order model (Eq. 3–5). Points are propagated transform by transform rath
 
 from __future__ import annotations
 
+import weakref
 from functools import cached_property
 from typing import TYPE_CHECKING, Mapping, Sequence
 
@@ -184,3 +185,29 @@ class ErrorModel:
         qv = ca.DM(self.pose_vector(pose))
         expr = ca.substitute(self._error, self._q, qv)
         return ca.Function("error_at_pose", [self._d], [ca.simplify(expr)], ["delta"], ["e"])
+
+
+_MODELS: "weakref.WeakKeyDictionary[Machine, dict[str, ErrorModel]]" = weakref.WeakKeyDictionary()
+
+
+def error_model(machine: "Machine", station: "str | int | Station" = 1) -> ErrorModel:
+    """The symbolic error model of one station of ``machine``, built once and then cached.
+
+    Parameters
+    ----------
+    machine
+        A loaded machine (:func:`allocator.load_model`).
+    station
+        Station name, 1-based index (int or digit string), or a :class:`Station`.
+
+    Returns
+    -------
+    ErrorModel
+        The same object on every call for the same machine and station; the cache is
+        released with the machine.
+    """
+    st = machine.station(station)
+    per_machine = _MODELS.setdefault(machine, {})
+    if st.name not in per_machine:
+        per_machine[st.name] = ErrorModel(machine, st)
+    return per_machine[st.name]

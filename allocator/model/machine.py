@@ -11,14 +11,11 @@ import fnmatch
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
 from allocator.kinematics.transforms import ERROR_COMPONENTS
-
-if TYPE_CHECKING:
-    from allocator.kinematics.errormodel import ErrorModel
 
 JOINT_TYPES = ("fixed", "prismatic", "revolute")
 SLOTS = ("pos", "mot")
@@ -160,8 +157,8 @@ class Calibration:
 class Machine:
     """A tree-structured machine loaded from a model file.
 
-    Use :func:`allocator.load_model` to build one. Error models are built lazily and
-    cached per station (:meth:`error_model`).
+    Use :func:`allocator.load_model` to build one. A machine is a description only; the
+    error model of a station is :func:`allocator.error_model` ``(machine, station)``.
     """
 
     def __init__(
@@ -190,7 +187,6 @@ class Machine:
         self.calibration = calibration
         self.description = description
         self.source = source
-        self._models: dict[str, ErrorModel] = {}
 
     def __repr__(self) -> str:
         return (
@@ -235,27 +231,31 @@ class Machine:
 
     # -- stations ---------------------------------------------------------------------
     def station(self, station: str | int | Station) -> Station:
-        """Look a station up by name, by 1-based index, or pass one through."""
+        """Look a station up by name, by 1-based index, or pass one through.
+
+        An int is an index. A string is a name first, then (if it is a digit string) an
+        index: a station named ``"2"`` is found by that name even when it is not the second.
+        """
         from ..errors import AllocatorError
 
         if isinstance(station, Station):
             return station
-        for s in self.stations:
-            if s.name == str(station):
-                return s
-        if isinstance(station, int) and 1 <= station <= len(self.stations):
-            return self.stations[station - 1]
+        if isinstance(station, str):
+            for s in self.stations:
+                if s.name == station.strip():
+                    return s
+        index: int | None = None
+        if isinstance(station, (int, np.integer)) and not isinstance(station, bool):
+            index = int(station)
+        elif isinstance(station, str) and station.strip().isdigit():
+            index = int(station.strip())
+        if index is not None and 1 <= index <= len(self.stations):
+            return self.stations[index - 1]
         names = ", ".join(s.name for s in self.stations)
-        raise AllocatorError(f"{self.source}: unknown station {station!r}; stations are: {names}")
-
-    def error_model(self, station: str | int | Station = 1) -> "ErrorModel":
-        """The symbolic error model of one station (built once, then cached)."""
-        from allocator.kinematics.errormodel import ErrorModel
-
-        st = self.station(station)
-        if st.name not in self._models:
-            self._models[st.name] = ErrorModel(self, st)
-        return self._models[st.name]
+        raise AllocatorError(
+            f"{self.source}: station: found {station!r}; allowed: a station name ({names}) "
+            f"or a 1-based index 1..{len(self.stations)}"
+        )
 
     # -- poses ------------------------------------------------------------------------
     @property

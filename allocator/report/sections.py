@@ -11,6 +11,7 @@ from allocator.analysis import sensitivity
 from allocator.analysis import workspace
 from ..model.machine import Machine
 from allocator.model.tolerances import budget_vector
+from allocator.kinematics.errormodel import error_model
 
 
 @dataclass
@@ -28,7 +29,7 @@ def _fmt_pose(pose: Mapping[str, float]) -> str:
 
 def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> Section:
     """Error, e_v and the Jacobian (keyed by parameter) at one pose, for the budget vector."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     delta = budget_vector(machine)
     err = model.error(pose, delta)
     data = {

@@ -18,6 +18,7 @@ from allocator.errors import AllocatorError
 from allocator.model.machine import Machine, Station
 from allocator.prob import ball_probability
 from allocator.model.tolerances import resolve_grades, variances
+from allocator.kinematics.errormodel import error_model
 
 DEFAULT_RADIUS = 0.05
 """The paper's limit on the volumetric error, mm."""
@@ -39,7 +40,7 @@ def covariance(
     distribution: str = "normal",
 ) -> np.ndarray:
     """First-order covariance ``Σ = J diag(σ²) Jᵀ`` (mm²) of the error at one pose."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     jac = model.jacobian(pose)
     return (jac * _variance_vector(machine, grades, model.parameters, distribution)) @ jac.T
 
@@ -118,7 +119,7 @@ def probabilities_on_poses(
     distribution: str = "normal",
 ) -> np.ndarray:
     """Exact P at many internal-unit poses (N, n_var) of one station, vectorised."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     var = _variance_vector(machine, grades, model.parameters, distribution)
     jac = model.jacobians(poses)
     cov = np.einsum("nik,k,njk->nij", jac, var, jac)
@@ -149,7 +150,7 @@ def critical_pose(
     best: tuple[float, str, np.ndarray] | None = None
     per_station: dict[str, dict] = {}
     for st in chosen:
-        model = machine.error_model(st)
+        model = error_model(machine, st)
         var = _variance_vector(machine, assignment, model.parameters, "normal")
 
         def p_at(q: np.ndarray) -> float:

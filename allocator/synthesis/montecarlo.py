@@ -26,6 +26,7 @@ from allocator.errors import AllocatorError
 from allocator.model.machine import Machine, Station
 from allocator.prob import wilson_interval
 from allocator.model.tolerances import resolve_grades, scales
+from allocator.kinematics.errormodel import error_model
 
 METHODS = ("mc", "qmc", "paper")
 PAPER_SAMPLES = 827
@@ -69,7 +70,7 @@ _KERNELS: "weakref.WeakKeyDictionary[Machine, dict[tuple, MonteCarloKernel]]" = 
 
 def kernel_for(machine: Machine, station: str | int | Station, pose: Mapping[str, float]) -> MonteCarloKernel:
     """The compiled kernel of one station at one pose (nominal geometry folded in), cached."""
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     cache = _KERNELS.setdefault(machine, {})
     key = (model.station.name, tuple(sorted(pose.items())))
     if key not in cache:
@@ -134,7 +135,7 @@ def simulate(
     if method != "paper" and (isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1):
         raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
     assignment = resolve_grades(machine, grades)
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     kernel = kernel_for(machine, model.station, pose)
     scale = _scale_vector(machine, assignment, model.parameters, distribution)
     start = time.perf_counter()
@@ -206,7 +207,7 @@ def sample_errors(
         ``deltas`` keyed by parameter name (mm / rad), ``ev`` the volumetric errors (mm).
     """
     assignment = resolve_grades(machine, grades)
-    model = machine.error_model(station)
+    model = error_model(machine, station)
     kernel = kernel_for(machine, model.station, pose)
     scale = _scale_vector(machine, assignment, model.parameters, distribution)
     delta = kernel.draw(scale, seed=int(seed), stop=int(samples), distribution=distribution)
@@ -239,7 +240,7 @@ def machine_yield(
     col = {p: i for i, p in enumerate(params)}
     stations = [s.name for s in machine.stations]
     kernels = {s: kernel_for(machine, s, pose) for s in stations}
-    cols = {s: np.array([col[p] for p in machine.error_model(s).parameters]) for s in stations}
+    cols = {s: np.array([col[p] for p in error_model(machine, s).parameters]) for s in stations}
     gen = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed))))
     all_in, per = 0, {s: 0 for s in stations}
     done = 0
