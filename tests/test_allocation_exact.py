@@ -187,3 +187,30 @@ def test_result_to_dict_is_json_and_keyed_by_names() -> None:
     assert set(back["probabilities"]) == set(problem.constraint_names)
     assert back["cost"] == pytest.approx(brute_force(problem).cost, abs=1e-9)
     assert back["probability"] == pytest.approx(min(back["probabilities"].values()), abs=0)
+
+
+def test_grouped_constraints_product_equals_brute_force() -> None:
+    """Joined constraints (product of probabilities) through the exact search and enumeration."""
+    import dataclasses
+
+    checked = 0
+    for seed in range(40):
+        base = random_problem(1000 + seed, n_constraints=(2, 4), monotone_costs=bool(seed % 2))
+        m = base.n_constraints
+        grouped = dataclasses.replace(base, groups=tuple(i // 2 for i in range(m)))
+        # The product of two probabilities is below each factor: same or costlier optimum.
+        ref = brute_force(grouped)
+        got = _solve_or_none(grouped)
+        if ref is None:
+            assert got is None
+            continue
+        checked += 1
+        assert got is not None and got.cost == pytest.approx(ref.cost, rel=1e-9, abs=1e-9)
+        idx = grouped.indices_of(got.grades)
+        p = grouped.probabilities(idx)
+        joint = [p[i] * (p[i + 1] if i + 1 < m else 1.0) for i in range(0, m, 2)]
+        assert min(joint) >= grouped.target - 1e-12
+        assert got.probability == pytest.approx(min(joint), abs=1e-12)
+        plain = brute_force(base)
+        assert plain is not None and plain.cost <= ref.cost + 1e-9
+    assert checked >= 20

@@ -57,7 +57,7 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     found: list[tuple[float, np.ndarray]] = []
     for idx in enumerate_assignments(problem):
         cost, p = _evaluate(problem, idx)
-        ok = p.min(axis=1) >= problem.target
+        ok = problem.combine(p).min(axis=1) >= problem.target
         if not ok.any():
             continue
         best = min(best, float(cost[ok].min()))
@@ -83,7 +83,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     best_cost, best_p, best_idx, best_probs = np.inf, -np.inf, None, None
     for idx in enumerate_assignments(problem):
         cost, p = _evaluate(problem, idx)
-        pmin = p.min(axis=1)
+        pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():
             continue

@@ -253,7 +253,7 @@ def _solve(
     chain = solver_chain(solver)
 
     probs_t = problem.probabilities(problem.tightest())
-    if probs_t.min() < problem.target:
+    if problem.combine(probs_t).min() < problem.target:
         raise infeasibility_error(problem, probs_t)
 
     pool = CutPool() if pool is None else pool
@@ -302,11 +302,12 @@ def _solve(
             used.append(adapter.NAME)
 
         probs = problem.probabilities(cand)
-        if probs.min() >= problem.target:
+        p_min = float(problem.combine(probs).min())
+        if p_min >= problem.target:
             return AllocationResult(
                 grades=problem.grades_of(cand),
                 cost=float(problem.cost(cand)),
-                probability=float(probs.min()),
+                probability=p_min,
                 probabilities=dict(zip(problem.constraint_names, map(float, probs))),
                 optimal=True,
                 iterations=iteration,
@@ -320,7 +321,7 @@ def _solve(
 
         # Failing candidate: no-goods at minimal failing points, then eigen cuts.
         cov = problem.covariances(cand)
-        failing_points = [(cand, float(probs.min()))]
+        failing_points = [(cand, p_min)]
         if strengthen:
             failing_points = [_minimal_failing(problem, cand, order)[:2] for order in orders]
         added = False

@@ -6,7 +6,12 @@ parameter it governs a variance; the covariance of ``e`` at constraint ``i`` is
 
     Σ_i(g) = J_i diag(fixed + Σ_j variances[j][g_j]) J_iᵀ,
 
-and an assignment is feasible when ``min_i P(‖e_i‖ ≤ radius) ≥ target``.
+and an assignment is feasible when ``min_i P(‖e_i‖ ≤ radius) ≥ target``. Constraints may be
+joined in groups (``groups``): a group's value is the product of its members' probabilities,
+a lower bound of their joint probability by the Gaussian correlation inequality (Royen
+2014: centred Gaussian errors, symmetric convex sets), and an assignment is then feasible
+when the smallest group value meets the target. A constraint with another radius ``θ`` is
+stated with its map scaled by ``radius / θ``.
 
 Because Σ_i is linear in the variances, it is a sum of precomputed 3×3 blocks
 ``A_ijg = J_i diag(variances[j][g]) J_iᵀ`` plus a fixed block, so evaluating many
@@ -91,6 +96,10 @@ class AllocationProblem:
         Allowed volumetric error (mm), > 0.
     target
         Required probability, in (0, 1).
+    groups
+        Optional, ``m`` group labels (ints), one per constraint; constraints with the same
+        label must hold jointly, through the product of their probabilities. ``None``
+        (the default) makes every constraint a group of its own.
 
     Raises
     ------
@@ -109,10 +118,12 @@ class AllocationProblem:
     constraint_names: tuple[str, ...]
     radius: float
     target: float
+    groups: tuple[int, ...] | None = None
     # Derived caches (set in __post_init__; excluded from init, repr and comparison).
     _fixed_blocks: np.ndarray = field(init=False, repr=False)
     _blocks: tuple[np.ndarray, ...] = field(init=False, repr=False)
     _offsets: np.ndarray = field(init=False, repr=False)
+    _group_index: np.ndarray | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -181,6 +192,17 @@ class AllocationProblem:
             raise _fail("target", self.target, "a probability in (0, 1)")
         set_(self, "radius", radius)
         set_(self, "target", target)
+
+        if self.groups is None:
+            set_(self, "_group_index", None)
+        else:
+            labels = tuple(self.groups)
+            if len(labels) != m or any(isinstance(g, bool) or not isinstance(g, (int, np.integer)) for g in labels):
+                raise _fail("groups", labels, f"{m} integer labels, one per constraint")
+            labels = tuple(int(g) for g in labels)
+            set_(self, "groups", labels)
+            _, index = np.unique(np.array(labels), return_inverse=True)
+            set_(self, "_group_index", None if len(set(labels)) == m else index)
 
         # Blocks A_ijg = J_i diag(v_jg) J_iᵀ, stored per component as (m, G_j, 3, 3).
         set_(self, "_fixed_blocks", np.einsum("irk,k,isk->irs", jac, fixed, jac))
@@ -302,9 +324,24 @@ class AllocationProblem:
         p = np.asarray(ball_probability(flat, self.radius), dtype=float)
         return p.reshape(cov.shape[:-2])
 
+    def combine(self, probabilities: np.ndarray) -> np.ndarray:
+        """Per-constraint probabilities ``(..., m)`` → per-group values ``(..., n_groups)``.
+
+        A group's value is the product of its members' probabilities (the Gaussian
+        correlation bound of their joint probability); without groups it is the identity.
+        """
+        p = np.asarray(probabilities, dtype=float)
+        if self._group_index is None:
+            return p
+        n_groups = int(self._group_index.max()) + 1
+        out = np.ones(p.shape[:-1] + (n_groups,))
+        for i, g in enumerate(self._group_index):
+            out[..., g] *= p[..., i]
+        return out
+
     def min_probability(self, indices: np.ndarray) -> np.ndarray | float:
-        """The smallest probability over the constraints, per assignment."""
-        p = self.probabilities(indices)
+        """The smallest group value (the smallest probability without groups), per assignment."""
+        p = self.combine(self.probabilities(indices))
         return float(p.min()) if p.ndim == 1 else p.min(axis=1)
 
     def variance_vector(self, indices: Sequence[int]) -> np.ndarray:
