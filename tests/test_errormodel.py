@@ -128,9 +128,9 @@ def _h_error(d6) -> np.ndarray:
     return _h_trans([ex, ey, ez]) @ _h_rot("x", ax) @ _h_rot("y", ay) @ _h_rot("z", az)
 
 
-def _oracle_point(data: Mapping[str, Any], station: Mapping[str, Any], pose: Mapping[str, float],
-                  delta: Mapping[str, float]) -> np.ndarray:
-    """Tool point in the part frame, from the parsed TOML only: T_part⁻¹ · T_tool · p_t."""
+def _oracle_transform(data: Mapping[str, Any], station: Mapping[str, Any], pose: Mapping[str, float],
+                      delta: Mapping[str, float]) -> np.ndarray:
+    """The tool frame in the part frame, from the parsed TOML only: T_part⁻¹ · T_tool (4×4)."""
     base, bodies, variables = data["machine"]["base"], data["bodies"], data["variables"]
 
     def joint(body: str) -> np.ndarray:
@@ -162,8 +162,14 @@ def _oracle_point(data: Mapping[str, Any], station: Mapping[str, Any], pose: Map
             body = bodies[body]["parent"]
         return out
 
+    return np.linalg.inv(to_base(station["part"])) @ to_base(station["tool"])
+
+
+def _oracle_point(data: Mapping[str, Any], station: Mapping[str, Any], pose: Mapping[str, float],
+                  delta: Mapping[str, float]) -> np.ndarray:
+    """Tool point in the part frame, from the parsed TOML only: T_part⁻¹ · T_tool · p_t."""
     p_tool = np.append(np.array(station.get("tool_point", [0.0, 0.0, 0.0]), float), 1.0)
-    return (np.linalg.inv(to_base(station["part"])) @ to_base(station["tool"]) @ p_tool)[:3]
+    return (_oracle_transform(data, station, pose, delta) @ p_tool)[:3]
 
 
 @pytest.mark.parametrize("model_name, station_index", [("shoe_last", 0), ("shoe_last", 5), ("vmc_3axis", 0)])

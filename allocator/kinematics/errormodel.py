@@ -51,20 +51,22 @@ def _joint_parts(joint: "Joint", q: ca.SX, variables: Sequence[str], delta: dict
     return [(r_nom, t_nom), slot("pos"), motion, slot("mot")]
 
 
-def _down(joint, q, variables, delta, point):
-    """Child-frame point → parent frame through one joint."""
+def _down(joint, q, variables, delta, point, rot):
+    """Child-frame point and frame orientation → parent frame through one joint."""
     for part in reversed(_joint_parts(joint, q, variables, delta)):
         if part is not None:
             point = tf.apply(part[0], part[1], point)
-    return point
+            rot = tf.matmul(part[0], rot)
+    return point, rot
 
 
-def _up(joint, q, variables, delta, point):
-    """Parent-frame point → child frame through one joint."""
+def _up(joint, q, variables, delta, point, rot):
+    """Parent-frame point and frame orientation → child frame through one joint."""
     for part in _joint_parts(joint, q, variables, delta):
         if part is not None:
             point = tf.apply_inverse(part[0], part[1], point)
-    return point
+            rot = tf.matmul(tf.transpose(part[0]), rot)
+    return point, rot
 
 
 class ErrorModel:
@@ -92,15 +94,20 @@ class ErrorModel:
         d = ca.SX.sym("delta", len(self.parameters))
         named = {p: d[i] for i, p in enumerate(self.parameters)}
         point = ca.SX(np.array(station.tool_point, float).reshape(3, 1))
+        # The tool frame's orientation travels with the point: R of T_part⁻¹ · T_tool.
+        rot = ca.SX.eye(3)
         for joint in reversed(tool_path):
-            point = _down(joint, q, self.variables, named, point)
+            point, rot = _down(joint, q, self.variables, named, point, rot)
         for joint in part_path:
-            point = _up(joint, q, self.variables, named, point)
-        nominal = ca.substitute(point, d, ca.SX.zeros(d.shape))
+            point, rot = _up(joint, q, self.variables, named, point, rot)
+        zero = ca.SX.zeros(d.shape)
+        nominal = ca.substitute(point, d, zero)
         error = point - nominal
-        jac = ca.substitute(ca.jacobian(error, d), d, ca.SX.zeros(d.shape))
+        jac = ca.substitute(ca.jacobian(error, d), d, zero)
         self._q, self._d = q, d
         self._point, self._nominal, self._error, self._jac = point, nominal, error, jac
+        self._rot = rot
+        self.tool_axis: np.ndarray = np.array(station.tool_axis, dtype=float)
         self.f_point = ca.Function("point", [q, d], [point], ["q", "delta"], ["p"])
         self.f_nominal = ca.Function("nominal", [q], [nominal], ["q"], ["p"])
         self.f_error = ca.Function("error", [q, d], [error], ["q", "delta"], ["e"])
@@ -169,6 +176,98 @@ class ErrorModel:
         """Jacobians on a batch of internal-unit poses, shape (N, 3, n)."""
         flat = evaluate_batch(self.f_jacobian, np.atleast_2d(poses))[0]
         return flat.reshape(len(flat), len(self.parameters), 3).transpose(0, 2, 1)
+
+    # -- orientation ------------------------------------------------------------------
+    # The orientation error is ε = log(R_act · R_nomᵀ)^∨ in the part frame. The exact value
+    # is taken numerically from the two rotations (a robust log); its first-order map is
+    # ∂w/∂δ at δ = 0 with w = vee(M − Mᵀ)/2, M = R_act R_nomᵀ, which equals ∂ε/∂δ there.
+    @cached_property
+    def f_rotation(self) -> ca.Function:
+        """``(q, δ) ↦ R``: orientation of the tool frame in the part frame (3×3)."""
+        return ca.Function("rotation", [self._q, self._d], [self._rot], ["q", "delta"], ["R"])
+
+    @cached_property
+    def f_orientation_jacobian(self) -> ca.Function:
+        """``q ↦ J_ε = ∂ε/∂δ`` at δ = 0 (3×n, rad per parameter unit)."""
+        zero = ca.SX.zeros(self._d.shape)
+        r_nom = ca.substitute(self._rot, self._d, zero)
+        m = ca.mtimes(self._rot, r_nom.T)
+        w = 0.5 * ca.vertcat(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+        jac = ca.substitute(ca.jacobian(w, self._d), self._d, zero)
+        return ca.Function("orientation_jacobian", [self._q], [jac], ["q"], ["J_eps"])
+
+    def rotation(self, pose: Mapping[str, float] | np.ndarray, delta: Mapping[str, float] | np.ndarray | None = None) -> np.ndarray:
+        """Orientation ``R`` (3×3) of the tool frame seen from the part frame; δ = 0 by default."""
+        return np.asarray(self.f_rotation(self.pose_vector(pose), self.delta_vector(delta)))
+
+    def orientation_error(self, pose: Mapping[str, float] | np.ndarray, delta: Mapping[str, float] | np.ndarray | None) -> np.ndarray:
+        """Exact orientation error ``ε = log(R_act R_nomᵀ)^∨`` (rad, part frame), shape (3,)."""
+        q = self.pose_vector(pose)
+        r_act = np.asarray(self.f_rotation(q, self.delta_vector(delta)))
+        r_nom = np.asarray(self.f_rotation(q, np.zeros(len(self.parameters))))
+        return tf.rotation_vector(r_act @ r_nom.T)
+
+    def orientation_jacobian(self, pose: Mapping[str, float] | np.ndarray) -> np.ndarray:
+        """First-order orientation map ``J_ε = ∂ε/∂δ`` at δ = 0, shape (3, n), rad per unit."""
+        return np.asarray(self.f_orientation_jacobian(self.pose_vector(pose)))
+
+    def orientation_jacobian_by_name(self, pose: Mapping[str, float] | np.ndarray) -> dict[str, list[float]]:
+        """Columns of the orientation Jacobian keyed by parameter name."""
+        jac = self.orientation_jacobian(pose)
+        return {p: jac[:, i].tolist() for i, p in enumerate(self.parameters)}
+
+    def nominal_tool_axis(self, pose: Mapping[str, float] | np.ndarray) -> np.ndarray:
+        """Nominal tool direction (unit vector) in the part frame."""
+        return self.rotation(pose) @ self.tool_axis
+
+    def tool_axis_deviation(self, pose: Mapping[str, float] | np.ndarray, delta: Mapping[str, float] | np.ndarray | None) -> float:
+        """Exact angle (rad) between the actual and the nominal tool axis."""
+        q = self.pose_vector(pose)
+        r_act = np.asarray(self.f_rotation(q, self.delta_vector(delta)))
+        r_nom = np.asarray(self.f_rotation(q, np.zeros(len(self.parameters))))
+        return float(tf.angle_between(r_act @ self.tool_axis, r_nom @ self.tool_axis))
+
+    def tilt_jacobian(self, pose: Mapping[str, float] | np.ndarray) -> np.ndarray:
+        """First-order tilt of the tool axis ``t = ε × a = −[a]× J_ε δ``, shape (3, n).
+
+        ``‖t‖ = ‖P⊥ ε‖`` is the first-order tool-axis deviation: a rotation about the tool
+        axis does not tilt it. The map has rank ≤ 2 (``aᵀ t = 0``).
+        """
+        return -tf.skew(self.nominal_tool_axis(pose)) @ self.orientation_jacobian(pose)
+
+    def rotations(self, poses: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+        """Rotations on a batch of internal-unit poses, ``delta`` (n,) or (N, n); shape (N, 3, 3)."""
+        d = np.zeros(len(self.parameters)) if delta is None else delta
+        flat = evaluate_batch(self.f_rotation, np.atleast_2d(poses), d)[0]
+        return flat.reshape(len(flat), 3, 3).transpose(0, 2, 1)  # column-major flattening
+
+    def orientation_errors(self, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Exact orientation errors on a batch, shape (N, 3), rad."""
+        r_act = self.rotations(poses, delta)
+        r_nom = self.rotations(poses)
+        if len(r_nom) == 1 and len(r_act) > 1:
+            r_nom = np.broadcast_to(r_nom, r_act.shape)
+        return tf.rotation_vector(r_act @ np.swapaxes(r_nom, -1, -2))
+
+    def tool_axis_deviations(self, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Exact tool-axis deviations on a batch, shape (N,), rad."""
+        r_act = self.rotations(poses, delta)
+        r_nom = self.rotations(poses)
+        return tf.angle_between(r_act @ self.tool_axis, r_nom @ self.tool_axis)
+
+    def orientation_jacobians(self, poses: np.ndarray) -> np.ndarray:
+        """Orientation Jacobians on a batch of internal-unit poses, shape (N, 3, n)."""
+        flat = evaluate_batch(self.f_orientation_jacobian, np.atleast_2d(poses))[0]
+        return flat.reshape(len(flat), len(self.parameters), 3).transpose(0, 2, 1)
+
+    def tilt_jacobians(self, poses: np.ndarray) -> np.ndarray:
+        """Tilt maps ``−[a(q)]× J_ε(q)`` on a batch, shape (N, 3, n)."""
+        axes = self.rotations(poses) @ self.tool_axis
+        skews = np.zeros((len(axes), 3, 3))
+        skews[:, 0, 1], skews[:, 0, 2] = -axes[:, 2], axes[:, 1]
+        skews[:, 1, 0], skews[:, 1, 2] = axes[:, 2], -axes[:, 0]
+        skews[:, 2, 0], skews[:, 2, 1] = -axes[:, 1], axes[:, 0]
+        return -skews @ self.orientation_jacobians(poses)
 
     # -- derived symbolic functions ---------------------------------------------------
     @cached_property

@@ -124,6 +124,37 @@ def small_error(delta: Sequence[Any]) -> tuple[Array, Array]:
     return rotation, translation
 
 
+def skew(v: Sequence[float]) -> np.ndarray:
+    """The cross-product matrix ``[v]×`` of a numeric 3-vector (``[v]× u = v × u``)."""
+    x, y, z = (float(c) for c in np.asarray(v, dtype=float).ravel())
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """The rotation vector ``log(R)^∨`` (axis × angle, rad) of rotations ``(..., 3, 3)``.
+
+    The angle is taken as ``atan2(‖w‖, (tr R − 1)/2)`` with ``w = vee(R − Rᵀ)/2``, which stays
+    accurate for the tiny angles of geometric errors, where ``arccos`` of the trace loses
+    every digit. Angles up to π − 1e-6 are served; at π itself the axis is not defined by ``w``.
+    """
+    m = np.asarray(rotation, dtype=float)
+    w = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], axis=-1)
+    s = np.linalg.norm(w, axis=-1)
+    c = 0.5 * (np.trace(m, axis1=-2, axis2=-1) - 1.0)
+    angle = np.arctan2(s, c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # angle / sin(angle) → 1 + angle²/6 as the angle vanishes.
+        scale = np.where(s > 1e-9, angle / np.where(s > 1e-9, s, 1.0), 1.0 + s * s / 6.0)
+    return scale[..., None] * w
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) between vectors ``(..., 3)``, accurate for tiny angles (``atan2`` form)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
 def small_error_first_order(delta: Sequence[float]) -> np.ndarray:
     """First-order form ``I + ΔT`` of the small-error transform (the paper's Eq. 3), 4×4."""
     ex, ey, ez, ax, ay, az = (float(v) for v in delta)

@@ -210,7 +210,7 @@ def _stations(top: Reader, machine: Machine) -> tuple[Station, ...]:
     bodies = [machine.base, *machine.joints]
     out: list[Station] = []
     for s in top.tables("stations"):
-        s.only(("name", "part", "tool", "tool_point", "description"))
+        s.only(("name", "part", "tool", "tool_point", "tool_axis", "description"))
         name = s.string("name") if s.has("name") else str(len(out) + 1)
         if not isinstance(s.raw("name", name), str):
             raise s.fail("name", s.raw("name"), "a string")
@@ -220,8 +220,9 @@ def _stations(top: Reader, machine: Machine) -> tuple[Station, ...]:
             raise s.fail("tool", tool, "a body other than the part")
         if any(o.name == name for o in out):
             raise s.fail("name", name, "a name not used by another station")
+        tool_axis = _unit(s.vector("tool_axis", 3), s, "tool_axis") if s.has("tool_axis") else (0.0, 0.0, 1.0)
         out.append(Station(name, part, tool, s.vector("tool_point", 3, (0.0, 0.0, 0.0), unit="mm"),
-                           s.string("description", "")))
+                           s.string("description", ""), tool_axis))
     if not out:
         raise top.fail("stations", [], "at least one [[stations]] entry")
     return tuple(out)

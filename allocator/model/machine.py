@@ -86,13 +86,18 @@ class Joint:
 
 @dataclass(frozen=True)
 class Station:
-    """A working station: the tool point of body ``tool`` seen from body ``part``."""
+    """A working station: the tool point of body ``tool`` seen from body ``part``.
+
+    ``tool_axis`` is the unit tool direction in the tool body's frame (the spindle axis);
+    it defines the tool-axis deviation (tilt) of the orientation error.
+    """
 
     name: str
     part: str
     tool: str
     tool_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
     description: str = ""
+    tool_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
