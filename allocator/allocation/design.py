@@ -239,3 +239,19 @@ def allocate(
         rel = relax(problem, discrete=result)
         relaxation = rel.to_dict() if hasattr(rel, "to_dict") else dict(rel.__dict__)
     return Design(result, constraints, crit, rounds, mc, relaxation, time.perf_counter() - start, exact_time)
+
+
+def missing_cost_models(machine: Machine) -> list[str]:
+    """Names of the components without a cost model (an allocation needs every one)."""
+    return [c.name for c in machine.components.values() if c.cost is None]
+
+
+def compare_schemes(machine: Machine, result: Design, radius: float) -> dict[str, dict]:
+    """Cost and exact P (at each scheme's own critical pose over the same stations) of the named schemes."""
+    stations = sorted({s for s, _ in result.constraints})
+    out = {}
+    for name, grades in machine.schemes.items():
+        crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations)
+        out[name] = {"grades": dict(grades), "cost": scheme_cost(machine, grades),
+                     "probability": crit.probability, "station": crit.station, "pose": crit.pose}
+    return out

@@ -60,17 +60,6 @@ def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
     return [parse_pose(p) for p in args.pose] if args.pose else None
 
 
-def compare_schemes(machine, result: design.Design, radius: float) -> dict[str, dict]:
-    """Cost and exact P (at each scheme's own critical pose over the same stations) of the named schemes."""
-    stations = sorted({s for s, _ in result.constraints})
-    out = {}
-    for name, grades in machine.schemes.items():
-        crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations)
-        out[name] = {"grades": dict(grades), "cost": design.scheme_cost(machine, grades),
-                     "probability": crit.probability, "station": crit.station, "pose": crit.pose}
-    return out
-
-
 def run_allocate(args: argparse.Namespace) -> int:
     machine = load(args)
     if not 0 < args.target < 1:
@@ -80,7 +69,7 @@ def run_allocate(args: argparse.Namespace) -> int:
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
         mc_samples=args.samples, seed=args.seed,
     )
-    res.comparisons = compare_schemes(machine, res, args.radius)
+    res.comparisons = design.compare_schemes(machine, res, args.radius)
     data = res.to_dict()
     a = res.allocation
     rel = res.relaxation or {}

@@ -75,3 +75,41 @@ def save_figure(fig: Any, path: str | Path, **kwargs: Any) -> Path:
     path = Path(path)
     fmt = (path.suffix.lstrip(".") or "png")
     return atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, **kwargs))
+
+
+class StagedFolder:
+    """Build a set of output files in a hidden folder beside ``out``; move them in on success.
+
+    ``with StagedFolder(out) as stage:`` gives the staging path to write into. When the block
+    ends normally every file is moved into ``out`` (each by an atomic rename, the report
+    file last, so a reader never finds a new report beside old figures); when it raises,
+    the staging folder is removed and ``out`` is left exactly as it was.
+    """
+
+    def __init__(self, out: str | Path, *, last: str = "report.md") -> None:
+        self.out = Path(out)
+        self.last = last
+        self.path: Path | None = None
+
+    def __enter__(self) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.path = Path(tempfile.mkdtemp(prefix=".staging-", dir=self.out))
+        return self.path
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        import shutil
+
+        assert self.path is not None  # set by __enter__
+        try:
+            if exc_type is None:
+                files = sorted(p for p in self.path.rglob("*") if p.is_file())
+                files.sort(key=lambda p: p.name == self.last)
+                mask = os.umask(0)
+                os.umask(mask)
+                for src in files:
+                    dst = self.out / src.relative_to(self.path)
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    os.chmod(src, 0o666 & ~mask)
+                    os.replace(src, dst)
+        finally:
+            shutil.rmtree(self.path, ignore_errors=True)

@@ -17,6 +17,7 @@ from allocator import synthesis
 from ..allocation import pareto_front
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import write_json, write_text
+from ..errors import AllocatorError
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
@@ -115,6 +116,13 @@ def reproduce(
     out = Path(out)
     fig_dir = out / "figures"
     machine = load_model(model)
+    missing = [s for s in ("primary", "way1", "way2") if s not in machine.schemes]
+    if missing:
+        raise AllocatorError(
+            f"{machine.source}: schemes: found {sorted(machine.schemes)}; allowed: a model with the paper's schemes "
+            f"primary, way1 and way2 (reproduce compares with the paper); for the study of any model use "
+            f"`allocator report MODEL`"
+        )
     results: dict[str, Any] = {"model": machine.source, "radius": radius, "target": target, "seed": seed}
 
     log("workspace analysis (paper §3.1) ...")
