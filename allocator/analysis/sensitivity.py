@@ -4,9 +4,13 @@ Workspace sensitivity (Eq. 6)::
 
     S_k = (1/V) ∫_V ∂e_v/∂δ_k (q, δ_b) dV ,   ∂e_v/∂δ = (e/‖e‖)ᵀ ∂e/∂δ (q, δ_b)
 
-evaluated at the budget vector δ_b (e_v = ‖e‖ has no derivative at δ = 0), integrated by
-a tensor Gauss–Legendre rule over the variable box. A linear parameter's S_k is
-dimensionless (mm/mm), an angular one's is in mm/rad.
+evaluated at the budget vector δ_b (e_v = ‖e‖ has no derivative at δ = 0). The integral
+over the variable box uses a tensor Gauss–Legendre rule while its node product stays under
+a budget (:data:`TENSOR_DEFAULTS`; 12 × 12 × 24 on the reference machine), and beyond that
+— many joint variables — randomised quasi-Monte Carlo: R independent scramblings of a Sobol
+sequence (:mod:`scipy.stats.qmc`, seeded), whose spread gives a standard error. The result
+says which rule was used and how many nodes. A linear parameter's S_k is dimensionless
+(mm/mm), an angular one's is in mm/rad.
 
 Local views at one pose: the gradient ∂e_v/∂δ_k at δ_b, the first-order Jacobian column
 norms ‖J_k‖ (J = ∂e/∂δ at δ = 0), and the variance contributions
@@ -21,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from allocator.analysis import designs
 from allocator.errors import AllocatorError
 from allocator.kinematics.evaluate import evaluate_batch
 from allocator.model.tolerances import DISTRIBUTIONS, variances
@@ -33,6 +38,20 @@ if TYPE_CHECKING:
 
 
 DEFAULT_LEVELS: tuple[tuple[int, ...], ...] = ((2, 2, 4), (4, 4, 8), (8, 8, 16), (12, 12, 24))
+"""The reference machine's convergence levels (what :func:`convergence` derives for it)."""
+
+TENSOR_DEFAULTS = {"length": 12, "angle": 24, "budget": 4096, "floor_length": 4, "floor_angle": 8}
+"""Preferred Gauss–Legendre nodes per kind, the node-product budget and the floors below
+which a tensor rule is not used (:func:`allocator.analysis.designs.tensor_counts`)."""
+
+SOBOL_POINTS = 1024
+"""Sobol points per scramble of the default quasi-Monte Carlo rule."""
+
+SOBOL_SCRAMBLES = 8
+"""Independent scramblings; their spread gives the standard error."""
+
+_LEVEL_FRACTIONS = (1 / 6, 1 / 3, 2 / 3, 1.0)
+RULES = ("auto", "tensor", "sobol")
 
 
 def split_linear_angular(values: Mapping[str, float]) -> tuple[dict[str, float], dict[str, float]]:
@@ -103,17 +122,6 @@ def gauss_legendre_box(bounds: np.ndarray, nodes: Sequence[int]) -> tuple[np.nda
     return points, weights
 
 
-def _nodes(machine: "Machine", nodes: Sequence[int] | Mapping[str, int]) -> tuple[int, ...]:
-    names = machine.variable_names
-    if isinstance(nodes, Mapping):
-        if set(nodes) != set(names):
-            raise AllocatorError(f"nodes: found counts for {sorted(nodes)}; allowed: one count for each of {list(names)}")
-        nodes = [nodes[n] for n in names]
-    if len(nodes) != len(names):
-        raise AllocatorError(f"nodes: found {len(nodes)} counts; allowed: {len(names)} (one per variable {list(names)})")
-    return tuple(int(n) for n in nodes)
-
-
 def ev_gradients(machine: "Machine", station: str | int, poses_internal: np.ndarray, delta: Mapping[str, float] | np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """e_v and ∂e_v/∂δ on a batch of internal poses, at δ (default: the budget vector).
 
@@ -146,15 +154,29 @@ class Sensitivity:
     values : dict
         parameter → S_k (linear: mm/mm; angular: mm/rad).
     nodes : dict
-        variable → Gauss–Legendre node count.
+        variable → Gauss–Legendre node count (tensor rule; empty for Sobol).
     mean_ev : float
         Workspace average of e_v (mm) by the same rule.
+    rule : str
+        ``"tensor Gauss-Legendre"`` or ``"scrambled Sobol"``.
+    points : int
+        Integrand evaluations (all scrambles together for Sobol).
+    standard_error : dict or None
+        parameter → standard error of S_k over the independent scrambles (Sobol only;
+        a tensor rule's error is shown by :func:`convergence`).
+    scrambles, seed : int or None
+        Sobol rule: number of independent scramblings and the seed they derive from.
     """
 
     station: str
     values: dict[str, float]
     nodes: dict[str, int]
     mean_ev: float
+    rule: str = "tensor Gauss-Legendre"
+    points: int = 0
+    standard_error: dict[str, float] | None = None
+    scrambles: int | None = None
+    seed: int | None = None
 
     @property
     def linear(self) -> dict[str, float]:
@@ -166,6 +188,15 @@ class Sensitivity:
         """S_k of the angular parameters (ax, ay, az), mm/rad: the paper's Fig. 6(b)."""
         return split_linear_angular(self.values)[1]
 
+    @property
+    def rule_text(self) -> str:
+        """The rule in words, e.g. ``Gauss–Legendre nodes z = 12, x = 12, c = 24``."""
+        if self.rule.startswith("tensor"):
+            return "Gauss–Legendre nodes " + ", ".join(f"{k} = {v:.4g}" for k, v in self.nodes.items())
+        worst = max(self.standard_error.values()) if self.standard_error else float("nan")
+        return (f"scrambled Sobol, {self.scrambles} × {self.points // max(self.scrambles or 1, 1)} points "
+                f"(seed {self.seed}), max standard error {worst:.2g}")
+
     def ranking(self, top: int | None = None, kind: str = "all") -> list[tuple[str, float]]:
         """Parameters by |S_k|, largest first; ``kind`` = ``"all"``, ``"linear"`` or ``"angular"``."""
         pick = {"all": self.values, "linear": self.linear, "angular": self.angular}
@@ -175,14 +206,50 @@ class Sensitivity:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready data keyed by parameter names."""
-        return {
+        out: dict[str, Any] = {
             "station": self.station,
             "nodes": dict(self.nodes),
-            "rule": "tensor Gauss-Legendre",
+            "rule": self.rule,
+            "points": self.points,
             "mean_e_v_mm": self.mean_ev,
             "linear_mm_per_mm": self.linear,
             "angular_mm_per_rad": self.angular,
         }
+        if self.standard_error is not None:
+            lin, ang = split_linear_angular(self.standard_error)
+            out.update(scrambles=self.scrambles, seed=self.seed,
+                       standard_error={"linear_mm_per_mm": lin, "angular_mm_per_rad": ang},
+                       max_standard_error=max(self.standard_error.values()))
+        return out
+
+
+def _check_positive(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise AllocatorError(f"{name}: found {value!r}; allowed: an integer >= {minimum}")
+    return int(value)
+
+
+def choose_rule(
+    machine: "Machine", nodes: Sequence[int] | Mapping[str, int] | int | None = None, rule: str = "auto",
+) -> tuple[str, dict[str, int] | None]:
+    """(rule, tensor nodes) that :func:`workspace_sensitivity` would use.
+
+    ``"auto"``: the given ``nodes``, else the default tensor counts when they fit the
+    budget (:data:`TENSOR_DEFAULTS`), else Sobol.
+    """
+    if rule not in RULES:
+        raise AllocatorError(f"rule: found {rule!r}; allowed: {', '.join(RULES)}")
+    if rule == "sobol":
+        return "sobol", None
+    if nodes is not None:
+        return "tensor", designs.check_counts(machine, nodes, "nodes", minimum=1)
+    counts = designs.tensor_counts(machine, **TENSOR_DEFAULTS)
+    if counts is None and rule == "tensor":
+        raise AllocatorError(
+            f"nodes: no default tensor rule fits {TENSOR_DEFAULTS['budget']} nodes for {len(machine.variable_names)} "
+            "variables; allowed: explicit node counts, or rule 'sobol'"
+        )
+    return ("tensor", counts) if counts is not None else ("sobol", None)
 
 
 def workspace_sensitivity(
@@ -190,9 +257,13 @@ def workspace_sensitivity(
     station: str | int,
     *,
     delta: Mapping[str, float] | np.ndarray | None = None,
-    nodes: Sequence[int] | Mapping[str, int] = (12, 12, 24),
+    nodes: Sequence[int] | Mapping[str, int] | int | None = None,
+    rule: str = "auto",
+    points: int = SOBOL_POINTS,
+    scrambles: int = SOBOL_SCRAMBLES,
+    seed: int = 0,
 ) -> Sensitivity:
-    """Eq. (6): S_k = (1/V) ∫_V ∂e_v/∂δ_k dV by a tensor Gauss–Legendre rule.
+    """Eq. (6): S_k = (1/V) ∫_V ∂e_v/∂δ_k dV, by Gauss–Legendre or scrambled Sobol points.
 
     Parameters
     ----------
@@ -203,24 +274,57 @@ def workspace_sensitivity(
     delta
         Where the gradient is taken (default: the budget vector).
     nodes
-        Gauss–Legendre nodes per variable (order of :attr:`Machine.variable_names`, or a
-        mapping). The integrand is smooth wherever e ≠ 0; see :func:`convergence`.
+        Gauss–Legendre nodes per variable (one for all, one per variable in the order of
+        :attr:`Machine.variable_names`, or a mapping); giving them selects the tensor rule.
+        Default: :data:`TENSOR_DEFAULTS` (12 per length, 24 per full-circle angle, shrunk to
+        fit 4096 nodes), Sobol when even the floors do not fit. The integrand is smooth
+        wherever e ≠ 0; see :func:`convergence`.
+    rule
+        ``"auto"`` (above), ``"tensor"`` or ``"sobol"``.
+    points, scrambles, seed
+        Sobol rule: points per scramble (rounded down to a power of two), independent
+        scramblings (≥ 2, for the standard error) and the seed they derive from.
 
     Returns
     -------
     Sensitivity
     """
-    counts = _nodes(machine, nodes)
+    kind, counts = choose_rule(machine, nodes, rule)
     model = error_model(machine, station)
-    points, weights = gauss_legendre_box(machine.bounds_internal(), counts)
-    ev, grad = ev_gradients(machine, station, points, delta)
-    w = weights / weights.sum()
-    avg = w @ grad
+    if kind == "tensor":
+        assert counts is not None  # choose_rule returns counts with the tensor rule
+        pts, weights = gauss_legendre_box(machine.bounds_internal(), list(counts.values()))
+        ev, grad = ev_gradients(machine, station, pts, delta)
+        w = weights / weights.sum()
+        return Sensitivity(
+            station=model.station.name,
+            values={p: float(v) for p, v in zip(model.parameters, w @ grad)},
+            nodes=dict(counts),
+            mean_ev=float(w @ ev),
+            points=len(pts),
+        )
+    points = _check_positive("points", points)
+    scrambles = _check_positive("scrambles", scrambles, 2)
+    from allocator.analysis.workspace import to_internal
+
+    estimates, means = [], []
+    for child in np.random.SeedSequence(int(seed)).spawn(scrambles):
+        u = designs.sobol_unit(len(machine.variable_names), points, child)
+        ev, grad = ev_gradients(machine, station, to_internal(machine, designs.unit_to_model(machine, u)), delta)
+        estimates.append(grad.mean(axis=0))
+        means.append(ev.mean())
+    est = np.array(estimates)
+    se = est.std(axis=0, ddof=1) / np.sqrt(scrambles)
     return Sensitivity(
         station=model.station.name,
-        values={p: float(v) for p, v in zip(model.parameters, avg)},
-        nodes=dict(zip(machine.variable_names, counts)),
-        mean_ev=float(w @ ev),
+        values={p: float(v) for p, v in zip(model.parameters, est.mean(axis=0))},
+        nodes={},
+        mean_ev=float(np.mean(means)),
+        rule="scrambled Sobol",
+        points=int(scrambles * len(u)),
+        standard_error={p: float(v) for p, v in zip(model.parameters, se)},
+        scrambles=scrambles,
+        seed=int(seed),
     )
 
 
@@ -231,45 +335,97 @@ class Convergence:
     Attributes
     ----------
     levels : list of dict
-        variable → node count, per level.
+        variable → node count per level (tensor rule), or ``{"points": n}`` (Sobol points
+        per scramble).
     values : list of dict
         parameter → S_k, per level.
     max_abs_change : list of float
         max_k |S_k(level i+1) − S_k(level i)|, one fewer than the levels.
+    rule : str
+        The rule of every level.
+    max_standard_error : list of float or None
+        Sobol rule: max_k of the standard error of S_k, per level.
     """
 
     station: str
     levels: list[dict[str, int]]
     values: list[dict[str, float]]
     max_abs_change: list[float]
+    rule: str = "tensor Gauss-Legendre"
+    max_standard_error: list[float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready table keyed by names."""
-        return {
-            "station": self.station,
-            "levels": [
-                {"nodes": lv, "S": vals, "max_abs_change_from_previous": (None if i == 0 else self.max_abs_change[i - 1])}
-                for i, (lv, vals) in enumerate(zip(self.levels, self.values))
-            ],
-        }
+        rows = []
+        for i, (lv, vals) in enumerate(zip(self.levels, self.values)):
+            row: dict[str, Any] = {"nodes": lv, "S": vals,
+                                   "max_abs_change_from_previous": (None if i == 0 else self.max_abs_change[i - 1])}
+            if self.max_standard_error is not None:
+                row["max_standard_error"] = self.max_standard_error[i]
+            rows.append(row)
+        return {"station": self.station, "rule": self.rule, "levels": rows}
+
+
+def _tensor_levels(counts: Mapping[str, int]) -> list[dict[str, int]]:
+    """The default rule's counts scaled by 1/6, 1/3, 2/3 and 1 (the reference machine's levels)."""
+    out: list[dict[str, int]] = []
+    for f in _LEVEL_FRACTIONS:
+        lv = {k: max(1, int(round(n * f))) for k, n in counts.items()}
+        if not out or lv != out[-1]:
+            out.append(lv)
+    if len(out) < 2:
+        out.append({k: 2 * n for k, n in counts.items()})
+    return out
 
 
 def convergence(
     machine: "Machine",
     station: str | int,
     *,
-    levels: Sequence[Sequence[int]] = DEFAULT_LEVELS,
+    levels: Sequence[Sequence[int]] | None = None,
     delta: Mapping[str, float] | np.ndarray | None = None,
+    nodes: Sequence[int] | Mapping[str, int] | int | None = None,
+    rule: str = "auto",
+    points: int = SOBOL_POINTS,
+    scrambles: int = SOBOL_SCRAMBLES,
+    seed: int = 0,
 ) -> Convergence:
-    """Eq. (6) at several node counts, to show the rule has converged."""
-    if len(levels) < 2:
-        raise AllocatorError(f"convergence: found {len(levels)} levels; allowed: at least 2")
-    results = [workspace_sensitivity(machine, station, delta=delta, nodes=lv) for lv in levels]
+    """Eq. (6) at several node counts, to show the rule has converged.
+
+    ``levels`` gives explicit tensor levels. Otherwise the rule of
+    :func:`workspace_sensitivity` (same ``nodes`` / ``rule``) is repeated at coarser
+    resolution: a tensor rule at 1/6, 1/3, 2/3 and all of its nodes per variable (on the
+    reference machine :data:`DEFAULT_LEVELS`), a Sobol rule at 1/16, 1/4 and all of its
+    points per scramble, each with its standard error.
+    """
+    if levels is not None:
+        if len(levels) < 2:
+            raise AllocatorError(f"convergence: found {len(levels)} levels; allowed: at least 2")
+        results = [workspace_sensitivity(machine, station, delta=delta, nodes=lv) for lv in levels]
+    else:
+        kind, counts = choose_rule(machine, nodes, rule)
+        if kind == "tensor":
+            assert counts is not None  # choose_rule returns counts with the tensor rule
+            results = [workspace_sensitivity(machine, station, delta=delta, nodes=lv) for lv in _tensor_levels(counts)]
+        else:
+            top = 2 ** int(np.floor(np.log2(_check_positive("points", points))))
+            sizes = sorted({max(2, top // 16), max(2, top // 4), top})
+            if len(sizes) < 2:
+                sizes = [top, 2 * top]
+            results = [workspace_sensitivity(machine, station, delta=delta, rule="sobol", points=n,
+                                             scrambles=scrambles, seed=seed) for n in sizes]
     names = list(results[0].values)
     changes = [
         float(max(abs(b.values[k] - a.values[k]) for k in names)) for a, b in zip(results, results[1:])
     ]
-    return Convergence(results[0].station, [r.nodes for r in results], [r.values for r in results], changes)
+    if results[0].standard_error is None:
+        return Convergence(results[0].station, [r.nodes for r in results], [r.values for r in results], changes)
+    return Convergence(
+        results[0].station,
+        [{"points": r.points // (r.scrambles or 1)} for r in results],
+        [r.values for r in results], changes, rule=results[0].rule,
+        max_standard_error=[max(r.standard_error.values()) for r in results],  # type: ignore[union-attr]
+    )
 
 
 # -- local views ----------------------------------------------------------------------

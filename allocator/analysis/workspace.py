@@ -7,6 +7,12 @@ budget vector (:func:`allocator.tolerances.budget_vector`) — along one joint v
 whole variable box of every station (:func:`compare_stations`, Fig. 5), and maximised
 over stations × box (:func:`max_error_pose`).
 
+Every function works for any number of joint variables (1 to 8 and beyond): the default
+point sets come from :func:`allocator.analysis.designs.default_design` (a fixed budget of
+points: a tensor grid while it fits, scrambled Sobol points beyond), and ``grid=`` overrides
+them. :func:`influence` ranks the variables by a measured criterion, so that an error map
+can be drawn over the two that matter most.
+
 The model gives the position of the tool point only, so the paper's Fig. 3(b) (angular
 error of the tool frame relative to the part) is not reproduced here: it would need the
 rotation part of the chain, which the error model does not carry.
@@ -22,6 +28,8 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 from scipy.optimize import minimize
 
+from allocator.analysis import designs
+from allocator.analysis.designs import PointDesign, is_full_circle
 from allocator.errors import AllocatorError
 from allocator.model.tolerances import budget_vector
 from allocator.kinematics.errormodel import error_model
@@ -33,7 +41,12 @@ if TYPE_CHECKING:
 COMPONENTS = ("x", "y", "z")
 """Names of the error-vector components (part frame)."""
 
-_FULL_CIRCLE_DEG = 360.0
+# Default point budgets (tensor grid while it fits, Sobol beyond). On the reference machine
+# (z, x, c) they give the grids it has always used: 8 × 6 × 24 for the max-error search and
+# 15 × 11 × 72 for the station comparison.
+MAX_ERROR_DEFAULTS = {"length": 8, "angle": 24, "budget": 1200}
+COMPARISON_DEFAULTS = {"length": 15, "angle": 72, "budget": 12000}
+INFLUENCE_POINTS = 256
 
 
 # -- helpers shared with sensitivity --------------------------------------------------
@@ -54,51 +67,14 @@ def resolve_delta(model: "ErrorModel", delta: Mapping[str, float] | np.ndarray |
     return model.delta_vector(delta)
 
 
-def is_full_circle(machine: "Machine", variable: str) -> bool:
-    """True for an angle variable whose range covers a whole turn (periodic)."""
-    var = machine.variables[variable]
-    return var.kind == "angle" and (var.upper - var.lower) >= _FULL_CIRCLE_DEG - 1e-9
-
-
 def _check_variable(machine: "Machine", name: str) -> None:
     if name not in machine.variables:
         raise AllocatorError(f"variable {name!r}: unknown; allowed: {', '.join(machine.variables)}")
 
 
-def _counts(machine: "Machine", grid: Sequence[int] | Mapping[str, int], what: str) -> list[int]:
-    """Node counts per variable, in :attr:`Machine.variable_names` order."""
-    names = machine.variable_names
-    if isinstance(grid, Mapping):
-        unknown = set(grid) - set(names)
-        if unknown or set(grid) != set(names):
-            raise AllocatorError(
-                f"{what}: found counts for {sorted(grid)}; allowed: one count for each of {list(names)}"
-            )
-        counts = [grid[n] for n in names]
-    else:
-        counts = list(grid)
-        if len(counts) != len(names):
-            raise AllocatorError(
-                f"{what}: found {len(counts)} counts; allowed: {len(names)} (one per variable {list(names)})"
-            )
-    for n, c in zip(names, counts):
-        if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 2:
-            raise AllocatorError(f"{what}: {n} = {c!r}; allowed: an integer count >= 2")
-    return [int(c) for c in counts]
-
-
-def grid_axes(machine: "Machine", grid: Sequence[int] | Mapping[str, int], *, what: str = "grid") -> list[np.ndarray]:
-    """Grid values per variable in model units.
-
-    Lengths and partial angle ranges: ``n`` equally spaced values including both ends.
-    Full-circle angles: ``n`` values ``lower + k·360/n`` (the end equals the start, so it is
-    left out rather than counted twice).
-    """
-    axes = []
-    for name, n in zip(machine.variable_names, _counts(machine, grid, what)):
-        var = machine.variables[name]
-        axes.append(np.linspace(var.lower, var.upper, n, endpoint=not is_full_circle(machine, name)))
-    return axes
+def grid_axes(machine: "Machine", grid: Sequence[int] | Mapping[str, int] | int, *, what: str = "grid") -> list[np.ndarray]:
+    """Tensor-grid values per variable in model units (see :func:`designs.grid_axes`)."""
+    return designs.grid_axes(machine, designs.check_counts(machine, grid, what))
 
 
 def to_internal(machine: "Machine", poses_model: np.ndarray) -> np.ndarray:
@@ -115,11 +91,6 @@ def to_model(machine: "Machine", poses_internal: np.ndarray) -> np.ndarray:
     for j, name in enumerate(machine.variable_names):
         out[:, j] = machine.variables[name].from_internal(out[:, j])
     return out
-
-
-def _mesh(axes: Sequence[np.ndarray]) -> np.ndarray:
-    """All grid points, (N, n_var), first variable slowest."""
-    return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
 
 
 def _errors_model_units(model: "ErrorModel", poses_model: np.ndarray, dvec: np.ndarray) -> np.ndarray:
@@ -355,12 +326,24 @@ class StationComparison:
     argmax : dict
         station → pose (model units) of the largest e_v.
     grid : dict
-        variable → node count.
+        variable → node count (tensor designs; empty for a Sobol design).
+    design : PointDesign
+        The point design; ``evaluated`` is the number of poses (with the box corners of a
+        Sobol design).
     """
 
     maxima: dict[str, dict[str, float]]
     argmax: dict[str, dict[str, float]]
     grid: dict[str, int]
+    design: PointDesign | None = None
+    evaluated: int = 0
+
+    @property
+    def design_text(self) -> str:
+        """How the workspace was sampled, one line (the tensor grid's counts, or the Sobol design)."""
+        if self.design is None or self.design.kind == "tensor":
+            return "grid " + ", ".join(f"{k} = {v}" for k, v in self.grid.items())
+        return f"{self.design.text()} + box corners"
 
     @property
     def stations(self) -> list[str]:
@@ -385,6 +368,8 @@ class StationComparison:
         """JSON-ready data keyed by station names."""
         return {
             "grid": dict(self.grid),
+            "design": self.design.to_dict() if self.design else {"kind": "tensor", "counts": dict(self.grid)},
+            "poses_evaluated": self.evaluated,
             "max_abs_error_mm": {s: dict(m) for s, m in self.maxima.items()},
             "argmax_e_v": {s: dict(p) for s, p in self.argmax.items()},
             "largest_station": self.largest,
@@ -392,14 +377,20 @@ class StationComparison:
         }
 
 
+def _design(machine: "Machine", grid: Any, defaults: Mapping[str, int], seed: int) -> PointDesign:
+    default = designs.default_design(machine, seed=seed, **defaults) if grid is None else None
+    return designs.resolve_design(machine, grid, default)
+
+
 def compare_stations(
     machine: "Machine",
     *,
     delta: Mapping[str, float] | np.ndarray | None = None,
-    grid: Sequence[int] | Mapping[str, int] = (15, 11, 72),
+    grid: int | Sequence[int] | Mapping[str, int] | PointDesign | None = None,
     stations: Sequence[str | int] | None = None,
+    seed: int = 0,
 ) -> StationComparison:
-    """Per station, the largest |e_x|, |e_y|, |e_z| and e_v over a workspace grid.
+    """Per station, the largest |e_x|, |e_y|, |e_z| and e_v over a workspace design.
 
     Parameters
     ----------
@@ -410,12 +401,18 @@ def compare_stations(
         model, each taking its own parameters; a plain vector is read in each station's
         own parameter order, so pass one only together with a single station.
     grid
-        Node counts per variable (order of :attr:`Machine.variable_names`, or a mapping).
+        Node counts per variable (one for all, one per variable in the order of
+        :attr:`Machine.variable_names`, or a mapping) or a :class:`PointDesign`. Default:
+        :func:`designs.default_design` with :data:`COMPARISON_DEFAULTS` (15 × 11 × 72 on
+        the reference machine; scrambled Sobol points plus the box corners when no tensor
+        grid fits the budget).
     stations
         Subset of stations (default: all).
+    seed
+        Scrambling seed of a default Sobol design.
     """
-    axes = grid_axes(machine, grid)
-    points = _mesh(axes)
+    design = _design(machine, grid, COMPARISON_DEFAULTS, seed)
+    points = designs.design_points(machine, design, with_corners=True)
     internal = to_internal(machine, points)
     maxima: dict[str, dict[str, float]] = {}
     argmax: dict[str, dict[str, float]] = {}
@@ -426,7 +423,7 @@ def compare_stations(
         absmax = np.abs(err).max(axis=0)
         maxima[name] = {"x": float(absmax[0]), "y": float(absmax[1]), "z": float(absmax[2]), "v": float(ev.max())}
         argmax[name] = _pose_dict(machine, points[int(np.argmax(ev))])
-    return StationComparison(maxima, argmax, dict(zip(machine.variable_names, map(len, axes))))
+    return StationComparison(maxima, argmax, dict(design.counts), design, len(points))
 
 
 # -- global maximum of e_v -------------------------------------------------------------
@@ -469,7 +466,10 @@ class MaxErrorPose:
     per_station : dict
         station → {"pose", "value"}: each station's refined maximum.
     grid : dict
-        variable → node count of the starting grid.
+        variable → node count of the starting grid (empty for a Sobol design).
+    design : PointDesign
+        The starting design; ``evaluated`` poses per station (a Sobol design with the box
+        corners).
     starts : int
         Refinement starts per station.
     """
@@ -483,6 +483,8 @@ class MaxErrorPose:
     grid: dict[str, int]
     starts: int
     units: dict[str, str] = field(default_factory=dict)
+    design: PointDesign | None = None
+    evaluated: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready data keyed by names."""
@@ -495,6 +497,8 @@ class MaxErrorPose:
             "grid_best": {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.grid_best.items()},
             "per_station": {s: {"pose": dict(r["pose"]), "e_v_mm": r["value"]} for s, r in self.per_station.items()},
             "grid": dict(self.grid),
+            "design": self.design.to_dict() if self.design else {"kind": "tensor", "counts": dict(self.grid)},
+            "poses_evaluated_per_station": self.evaluated,
             "starts_per_station": self.starts,
         }
 
@@ -530,17 +534,18 @@ def max_error_pose(
     *,
     delta: Mapping[str, float] | np.ndarray | None = None,
     stations: Sequence[str | int] | None = None,
-    grid: Sequence[int] | Mapping[str, int] = (8, 6, 24),
+    grid: int | Sequence[int] | Mapping[str, int] | PointDesign | None = None,
     starts: int = 4,
+    seed: int = 0,
 ) -> MaxErrorPose:
     """Global maximum of e_v over stations × the variable box.
 
-    A coarse grid per station (vectorised through :meth:`ErrorModel.errors`) supplies the
+    A coarse design per station (vectorised through :meth:`ErrorModel.errors`) supplies the
     ``starts`` best points of each station; each is refined by L-BFGS-B with the analytic
     gradient ∂e_v/∂q of :attr:`ErrorModel.f_ev_and_gradients`, in unit-box coordinates,
     with bounds on lengths and partial angle ranges and none on full-circle angles
     (wrapped into the range afterwards). The best refined point wins; it can only improve
-    on the grid (the grid point itself is kept when refinement does not beat it).
+    on the design (the design point itself is kept when refinement does not beat it).
 
     Parameters
     ----------
@@ -551,9 +556,15 @@ def max_error_pose(
     stations
         Stations searched (default: all).
     grid
-        Starting-grid node counts per variable.
+        Starting design: node counts (one for all, one per variable, or a mapping) or a
+        :class:`PointDesign`. Default: :func:`designs.default_design` with
+        :data:`MAX_ERROR_DEFAULTS` — 8 × 6 × 24 on the reference machine, at most 1200
+        poses per station on any machine (scrambled Sobol points plus the box corners when
+        no tensor grid above the floors fits).
     starts
         Refinement starts per station.
+    seed
+        Scrambling seed of a default Sobol design.
 
     Returns
     -------
@@ -561,8 +572,8 @@ def max_error_pose(
     """
     if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 1:
         raise AllocatorError(f"max_error_pose: starts = {starts!r}; allowed: an integer >= 1")
-    axes = grid_axes(machine, grid)
-    points_internal = to_internal(machine, _mesh(axes))
+    design = _design(machine, grid, MAX_ERROR_DEFAULTS, seed)
+    points_internal = to_internal(machine, designs.design_points(machine, design, with_corners=True))
     per_station: dict[str, dict[str, Any]] = {}
     grid_best: dict[str, Any] = {"value": -np.inf}
     best: tuple[str, np.ndarray, float] | None = None
@@ -591,7 +602,79 @@ def max_error_pose(
         error=dict(zip(COMPONENTS, map(float, err))),
         grid_best=grid_best,
         per_station=per_station,
-        grid=dict(zip(machine.variable_names, map(len, axes))),
+        grid=dict(design.counts),
         starts=int(starts),
         units=_units(machine),
+        design=design,
+        evaluated=len(points_internal),
     )
+
+
+# -- which variables matter ------------------------------------------------------------
+
+@dataclass
+class Influence:
+    """How strongly each joint variable moves e_v over the workspace, one station.
+
+    ``values[j] = E[(∂e_v/∂u_j)²]`` with ``u_j`` the variable scaled to [0, 1] over its
+    range: a derivative-based global sensitivity measure (it bounds the total Sobol index,
+    ν_j / π² ≥ total variance share × Var e_v, so a variable that changes e_v through any
+    interaction scores too), estimated on a seeded scrambled Sobol design.
+
+    Attributes
+    ----------
+    station : str
+    values : dict
+        variable → E[(∂e_v/∂u_j)²] (mm²), in machine order.
+    points : int
+        Size of the design.
+    seed : int
+    """
+
+    station: str
+    values: dict[str, float]
+    points: int
+    seed: int
+
+    @property
+    def order(self) -> list[str]:
+        """Variables from the most to the least influential (ties: machine order)."""
+        names = list(self.values)
+        return sorted(names, key=lambda n: (-self.values[n], names.index(n)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready data keyed by variable names."""
+        return {
+            "station": self.station,
+            "criterion": "mean squared derivative of e_v in range-scaled variables, E[(de_v/du_j)^2] (mm^2)",
+            "values_mm2": dict(self.values),
+            "order": self.order,
+            "design": f"{self.points} scrambled Sobol points (seed {self.seed})",
+        }
+
+
+def influence(
+    machine: "Machine",
+    station: str | int,
+    *,
+    delta: Mapping[str, float] | np.ndarray | None = None,
+    points: int = INFLUENCE_POINTS,
+    seed: int = 0,
+) -> Influence:
+    """Rank the joint variables by E[(∂e_v/∂u_j)²] over a Sobol design (see :class:`Influence`)."""
+    if isinstance(points, bool) or not isinstance(points, (int, np.integer)) or points < 2:
+        raise AllocatorError(f"influence: points = {points!r}; allowed: an integer >= 2")
+    model = error_model(machine, station)
+    dvec = resolve_delta(model, delta)
+    u = designs.sobol_unit(len(machine.variable_names), points, seed)
+    q = to_internal(machine, designs.unit_to_model(machine, u))
+    bounds = machine.bounds_internal()
+    scale = bounds[:, 1] - bounds[:, 0]
+    from allocator.kinematics.evaluate import evaluate_batch
+
+    _, dq, _ = evaluate_batch(model.f_ev_and_gradients, q, dvec)
+    dq = np.asarray(dq, dtype=float).reshape(len(q), -1) * scale
+    # Where e = 0 exactly, e_v has no derivative; such isolated poses carry no weight.
+    dq = np.where(np.isfinite(dq), dq, 0.0)
+    nu = np.mean(dq * dq, axis=0)
+    return Influence(model.station.name, dict(zip(machine.variable_names, map(float, nu))), len(q), int(seed))

@@ -108,7 +108,7 @@ def fig5(comparison: "StationComparison", path: str | Path, *, include_ev: bool 
     ax.set_xticklabels(stations)
     ax.set_xlabel("station (motion chain)")
     ax.set_ylabel("maximum over the workspace (mm)")
-    ax.set_title(f"Largest error per station (grid {_fixed_text(comparison.grid)})", fontsize=10)
+    ax.set_title(f"Largest error per station ({comparison.design_text})", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return _save(fig, path)
@@ -133,7 +133,7 @@ def fig6(sensitivity: "Sensitivity", path: str | Path) -> Path:
     _bars(b, sensitivity.angular, ylabel="$|S_k|$ (mm/rad)", title="(b) angular error sensitivity", colour="tab:purple")
     fig.suptitle(
         f"Workspace-averaged sensitivity of $e_v$ (Eq. 6), station {sensitivity.station}, "
-        f"Gauss–Legendre nodes {_fixed_text(sensitivity.nodes)}; red bars: negative $S_k$",
+        f"{sensitivity.rule_text}; red bars: negative $S_k$",
         fontsize=10,
     )
     return _save(fig, path)
@@ -193,9 +193,15 @@ def convergence_figure(conv: "Convergence", path: str | Path) -> Path:
     tup = ["(" + ",".join(str(n) for n in lv.values()) + ")" for lv in conv.levels]
     labels = [f"{a}→{b}" for a, b in zip(tup, tup[1:])]
     ax.semilogy(np.arange(len(labels)), np.maximum(conv.max_abs_change, 1e-300), "o-")
+    if conv.max_standard_error is not None:
+        # The standard error of the finer level of each pair: the change should be of its size.
+        ax.semilogy(np.arange(len(labels)), np.maximum(conv.max_standard_error[1:], 1e-300), "s--",
+                    label="max standard error (finer level)")
+        ax.legend(fontsize=8)
     ax.set_xticks(np.arange(len(labels)))
     ax.set_xticklabels(labels, fontsize=8)
-    ax.set_xlabel(f"nodes per variable ({', '.join(conv.levels[0].keys())})")
+    ax.set_xlabel("Sobol points per scramble" if conv.max_standard_error is not None
+                  else f"nodes per variable ({', '.join(conv.levels[0].keys())})")
     ax.set_ylabel("max$_k$ |ΔS$_k$| (mm/mm or mm/rad)")
     ax.set_title(f"Convergence of Eq. (6), station {conv.station}", fontsize=10)
     ax.grid(alpha=0.3, which="both")

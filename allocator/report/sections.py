@@ -49,19 +49,45 @@ def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> 
     return Section(data, text)
 
 
-def workspace_analysis(machine: Machine, out: Path | None, *, stations: list[str] | None = None) -> Section:
-    """Max-error pose, station comparison, sweeps (Figs. 3–5) and an error map."""
-    best = workspace.max_error_pose(machine, stations=stations)
-    comparison = workspace.compare_stations(machine, stations=stations)
+def map_variables(machine: Machine, station: str) -> tuple[tuple[str, str] | None, dict[str, Any]]:
+    """The two most influential variables for the error map (:func:`workspace.influence`).
+
+    The pair is drawn with an angle on the rows when it holds one (as the paper's maps),
+    else in machine order. One variable: no map (its sweep is the whole workspace).
+    """
+    names = list(machine.variable_names)
+    if len(names) < 2:
+        return None, {"variables": None, "reason": "one joint variable: its sweep covers the whole workspace"}
+    infl = workspace.influence(machine, station)
+    pair = sorted(infl.order[:2], key=names.index)
+    angles = [v for v in pair if machine.variables[v].kind == "angle"]
+    if len(angles) == 1:
+        pair = [angles[0]] + [v for v in pair if v != angles[0]]
+    return (pair[0], pair[1]), {"variables": list(pair), "chosen_by": infl.to_dict()}
+
+
+def workspace_analysis(
+    machine: Machine, out: Path | None, *, stations: list[str] | None = None, grid: Any = None,
+) -> Section:
+    """Max-error pose, station comparison, sweeps (Figs. 3–5) and an error map, for any number of variables.
+
+    ``grid`` overrides the default point designs of the max-error search and the station
+    comparison (see :func:`workspace.max_error_pose`). Each variable is swept with the others
+    held at the max-error pose; the map is drawn over the two most influential variables.
+    """
+    best = workspace.max_error_pose(machine, stations=stations, grid=grid)
+    comparison = workspace.compare_stations(machine, stations=stations, grid=grid)
     st = best.station
     angle = next((v for v in machine.variable_names if machine.variables[v].kind == "angle"), None)
     lengths = [v for v in machine.variable_names if machine.variables[v].kind == "length"]
-    sweeps = {v: workspace.sweep(machine, st, v) for v in machine.variable_names}
+    sweeps = {v: workspace.sweep(machine, st, v, fixed=best.pose) for v in machine.variable_names}
+    pair, map_info = map_variables(machine, st)
     data: dict[str, Any] = {
         "budget": {"scheme": machine.budget.scheme, "fraction": machine.budget.fraction},
         "max_pose": best.to_dict(),
         "stations": comparison.to_dict(),
         "sweeps": {v: s.to_dict() for v, s in sweeps.items()},
+        "error_map": map_info,
     }
     figs: dict[str, str] = {}
     if out is not None:
@@ -71,9 +97,10 @@ def workspace_analysis(machine: Machine, out: Path | None, *, stations: list[str
         if len(lengths) >= 2:
             figs["fig4_lengths"] = str(figures.fig4(sweeps[lengths[0]], sweeps[lengths[1]], out / "fig4_error_vs_slides.png"))
         figs["fig5_stations"] = str(figures.fig5(comparison, out / "fig5_stations.png", include_ev=True))
-        if len(machine.variable_names) >= 2:
-            a, b = (angle, lengths[0]) if angle and lengths else machine.variable_names[:2]
-            emap = workspace.error_map(machine, st, a, b)
+        if pair is not None:
+            a, b = pair
+            emap = workspace.error_map(machine, st, a, b, fixed=best.pose)
+            map_info["max_e_v_mm"] = float(emap.ev.max())
             figs["error_map"] = str(figures.error_map_figure(emap, out / f"error_map_{a}_{b}.png"))
     largest = comparison.largest if hasattr(comparison, "largest") else None
     lines = [
@@ -85,16 +112,25 @@ def workspace_analysis(machine: Machine, out: Path | None, *, stations: list[str
     ]
     if largest is not None:
         lines.append(f"largest chain: {largest}")
+    if best.design is not None and best.design.kind != "tensor":
+        lines.append(f"search design: {best.design.text()} + box corners per station; "
+                     f"comparison: {comparison.design_text}")
+    if pair is not None:
+        lines.append(f"error map over {pair[0]} x {pair[1]} (largest mean squared de_v/du over the workspace)")
     return Section(data, "\n".join(lines), figs)
 
 
 def sensitivity_analysis(
     machine: Machine, station: str, pose: Mapping[str, float], scheme: str | Mapping[str, int],
-    out: Path | None, *, top: int = 8,
+    out: Path | None, *, top: int = 8, grid: Any = None,
 ) -> Section:
-    """Eq. (6) with its convergence, local sensitivities at ``pose``, variance contributions."""
-    sens = sensitivity.workspace_sensitivity(machine, station)
-    conv = sensitivity.convergence(machine, station)
+    """Eq. (6) with its convergence, local sensitivities at ``pose``, variance contributions.
+
+    ``grid`` (Gauss–Legendre nodes per variable) overrides the default rule, which is a
+    tensor rule while it is cheap and scrambled Sobol points beyond.
+    """
+    sens = sensitivity.workspace_sensitivity(machine, station, nodes=grid)
+    conv = sensitivity.convergence(machine, station, nodes=grid)
     local = sensitivity.local_sensitivity(machine, station, pose)
     contrib = sensitivity.variance_contributions(machine, station, pose, scheme)
     data = {
@@ -110,13 +146,16 @@ def sensitivity_analysis(
         figs["convergence"] = str(figures.convergence_figure(conv, out / "sensitivity_convergence.png"))
     lin = sens.ranking(top=3, kind="linear")
     ang = sens.ranking(top=3, kind="angular")
+    rule = ("Gauss-Legendre nodes " + " x ".join(f"{k}:{v}" for k, v in sens.nodes.items())
+            if sens.nodes else sens.rule_text)
     lines = [
-        f"Eq. (6) sensitivities, station {station}, Gauss-Legendre nodes "
-        + " x ".join(f"{k}:{v}" for k, v in sens.nodes.items()),
+        f"Eq. (6) sensitivities, station {station}, {rule}",
         "  linear (mm/mm):  " + ", ".join(f"{p} {v:+.3f}" for p, v in lin),
         "  angular (mm/rad): " + ", ".join(f"{p} {v:+.1f}" for p, v in ang),
         f"  convergence (max |change| between node levels): "
-        + ", ".join(f"{c:.2g}" for c in conv.max_abs_change),
+        + ", ".join(f"{c:.2g}" for c in conv.max_abs_change)
+        + ("" if conv.max_standard_error is None else
+           "; max standard error per level: " + ", ".join(f"{e:.2g}" for e in conv.max_standard_error)),
         f"variance contributions at {_fmt_pose(pose)} (scheme {scheme if isinstance(scheme, str) else 'custom'}):",
         "  " + ", ".join(f"{c} {v:.1f}%" for c, v in sorted(contrib.by_component.items(), key=lambda kv: -kv[1])),
         "  top parameters: " + ", ".join(f"{p} {v:.1f}%" for p, v in contrib.ranking(top)),

@@ -9,7 +9,7 @@ exact covariance; the Gaussian probability is then an approximation (Monte Carlo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 from scipy.optimize import minimize
@@ -19,6 +19,9 @@ from allocator.model.machine import Machine, Station
 from allocator.prob import ball_probability
 from allocator.model.tolerances import resolve_grades, variances
 from allocator.kinematics.errormodel import error_model
+
+if TYPE_CHECKING:
+    from allocator.analysis.designs import PointDesign
 
 DEFAULT_RADIUS = 0.05
 """The paper's limit on the volumetric error, mm."""
@@ -98,20 +101,31 @@ class CriticalPose:
     radius: float
     grades: dict[str, int]
     per_station: dict[str, dict] = field(default_factory=dict)
+    design: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        """JSON-ready data keyed by names (``design``: the starting point design)."""
         return {
             "station": self.station, "pose": self.pose, "probability": self.probability,
             "radius": self.radius, "grades": self.grades, "per_station": self.per_station,
+            "design": dict(self.design),
         }
 
 
-def _grid(machine: Machine, counts: Sequence[int]) -> np.ndarray:
-    """All grid poses (internal units), full-circle angles without a repeated end point."""
-    from allocator.analysis.workspace import grid_axes, to_internal
+CRITICAL_DEFAULTS = {"length": 6, "angle": 24, "budget": 1200}
+"""Default starting design of :func:`critical_pose`: 6 poses per length, 24 per full turn,
+at most 1200 poses per station (6 × 6 × 24 on the reference machine; scrambled Sobol points
+plus the box corners when no tensor grid fits; see :mod:`allocator.analysis.designs`)."""
 
-    mesh = np.meshgrid(*grid_axes(machine, counts), indexing="ij")
-    return to_internal(machine, np.stack([m.ravel() for m in mesh], axis=1))
+
+def _grid(machine: Machine, grid=None, *, seed: int = 0) -> tuple[np.ndarray, "PointDesign"]:
+    """Starting poses (internal units) and their design; full-circle angles without a repeated end point."""
+    from allocator.analysis import designs
+    from allocator.analysis.workspace import to_internal
+
+    default = designs.default_design(machine, seed=seed, **CRITICAL_DEFAULTS) if grid is None else None
+    design = designs.resolve_design(machine, grid, default)
+    return to_internal(machine, designs.design_points(machine, design, with_corners=True)), design
 
 
 def probabilities_on_poses(
@@ -132,19 +146,37 @@ def critical_pose(
     *,
     radius: float = DEFAULT_RADIUS,
     stations: Sequence[str | int | Station] | None = None,
-    grid: Sequence[int] | None = None,
+    grid: "int | Sequence[int] | Mapping[str, int] | PointDesign | None" = None,
     refine: int = 3,
+    seed: int = 0,
 ) -> CriticalPose:
     """Minimise the exact ``P(e_v ≤ r)`` over stations × the variable box.
 
-    A grid (default 6 points per length variable, 24 per angle) locates the basin; the
-    best ``refine`` grid points of each station are refined by bounded L-BFGS-B.
+    A starting design locates the basin; the best ``refine`` points of each station are
+    refined by bounded L-BFGS-B.
+
+    Parameters
+    ----------
+    machine, grades
+        The machine and a grade assignment (scheme name or component → grade).
+    radius
+        Limit on e_v, mm.
+    stations
+        Stations searched (name or 1-based index; default: all).
+    grid
+        Starting design: node counts (one for all, one per variable, or a mapping) or a
+        :class:`~allocator.analysis.designs.PointDesign`. Default: :data:`CRITICAL_DEFAULTS`
+        — a bounded number of poses whatever the number of variables.
+    refine
+        Refinement starts per station.
+    seed
+        Scrambling seed of a default Sobol design.
     """
     radius = _check_radius(radius)
     assignment = resolve_grades(machine, grades)
-    if grid is None:
-        grid = [24 if machine.variables[v].kind == "angle" else 6 for v in machine.variable_names]
-    poses = _grid(machine, grid)
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 1:
+        raise AllocatorError(f"critical_pose: refine = {refine!r}; allowed: an integer >= 1")
+    poses, design = _grid(machine, grid, seed=seed)
     bounds = machine.bounds_internal()
     chosen = [machine.station(s) for s in (stations if stations is not None else machine.stations)]
     best: tuple[float, str, np.ndarray] | None = None
@@ -174,4 +206,5 @@ def critical_pose(
         if best is None or st_best[0] < best[0]:
             best = (st_best[0], st.name, st_best[1])
     assert best is not None  # chosen is never empty: a machine has at least one station
-    return CriticalPose(best[1], machine.pose_mapping(best[2]), best[0], radius, assignment, per_station)
+    return CriticalPose(best[1], machine.pose_mapping(best[2]), best[0], radius, assignment, per_station,
+                        design.to_dict())
