@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -170,6 +170,7 @@ def allocate(
     seed: int = 0,
     with_relaxation: bool = True,
     max_rounds: int = 20,
+    grid: Any = None,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -189,6 +190,9 @@ def allocate(
         Scheme whose critical pose seeds the pose set; default: the model's first scheme.
     mc_samples
         Monte Carlo check of the result on the nonlinear model; 0 skips it.
+    grid
+        Starting design of every critical-pose search (see :func:`synthesis.critical_pose`;
+        default: its bounded default design).
 
     Notes
     -----
@@ -204,13 +208,13 @@ def allocate(
     elif stations is not None:
         chosen = [machine.station(s).name for s in stations]
     else:
-        chosen = [synthesis.critical_pose(machine, reference, radius=radius).station]
+        chosen = [synthesis.critical_pose(machine, reference, radius=radius, grid=grid).station]
     if poses is not None:
         constraints: list[Constraint] = [(st, dict(p)) for st in chosen for p in poses]
         for _, p in constraints:
             machine.pose_vector(p)
     else:
-        crit_ref = synthesis.critical_pose(machine, reference, radius=radius, stations=chosen)
+        crit_ref = synthesis.critical_pose(machine, reference, radius=radius, stations=chosen, grid=grid)
         constraints = [(st, crit_ref.per_station[st]["pose"]) for st in chosen]
 
     rounds = 0
@@ -220,7 +224,7 @@ def allocate(
         problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades)
         result = solve(problem, solver=solver, time_limit=time_limit)
         exact_time += result.solve_time_s
-        crit = synthesis.critical_pose(machine, result.grades, radius=radius, stations=chosen)
+        crit = synthesis.critical_pose(machine, result.grades, radius=radius, stations=chosen, grid=grid)
         if poses is not None or crit.probability >= target - 1e-12 or rounds >= max_rounds:
             break
         constraints.append((crit.station, crit.pose))

@@ -12,7 +12,7 @@ from allocator.report import figures_allocation
 from allocator import synthesis
 from ..allocation import best_probability_within_budget, pareto_front
 from ..errors import AllocatorError
-from .common import add_model, add_output, emit, load, parse_pose
+from .common import add_grid, add_model, add_output, emit, load, parse_grid, parse_pose
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -26,6 +26,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", metavar="SCHEME", help="scheme whose critical pose seeds the pose set (default: the first)")
     p.add_argument("--solver", choices=("HIGHS", "SCIPY"), default="HIGHS", help="MILP solver (default HIGHS; SCIPY is the fallback)")
     p.add_argument("--time-limit", type=float, default=60.0, help="seconds per MILP solve (default 60)")
+    add_grid(p, "starting design of every critical-pose search")
     add_output(p)
 
 
@@ -60,12 +61,12 @@ def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
     return [parse_pose(p) for p in args.pose] if args.pose else None
 
 
-def compare_schemes(machine, result: design.Design, radius: float) -> dict[str, dict]:
+def compare_schemes(machine, result: design.Design, radius: float, grid=None) -> dict[str, dict]:
     """Cost and exact P (at each scheme's own critical pose over the same stations) of the named schemes."""
     stations = sorted({s for s, _ in result.constraints})
     out = {}
     for name, grades in machine.schemes.items():
-        crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations)
+        crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations, grid=grid)
         out[name] = {"grades": dict(grades), "cost": design.scheme_cost(machine, grades),
                      "probability": crit.probability, "station": crit.station, "pose": crit.pose}
     return out
@@ -75,12 +76,13 @@ def run_allocate(args: argparse.Namespace) -> int:
     machine = load(args)
     if not 0 < args.target < 1:
         raise AllocatorError(f"--target: found {args.target}; allowed: a probability strictly between 0 and 1")
+    grid = parse_grid(args.grid, machine)
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=args.station, poses=_poses(args),
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
-        mc_samples=args.samples, seed=args.seed,
+        mc_samples=args.samples, seed=args.seed, grid=grid,
     )
-    res.comparisons = compare_schemes(machine, res, args.radius)
+    res.comparisons = compare_schemes(machine, res, args.radius, grid)
     data = res.to_dict()
     a = res.allocation
     rel = res.relaxation or {}
@@ -126,16 +128,17 @@ def _targets(text: str) -> list[float]:
 def run_pareto(args: argparse.Namespace) -> int:
     machine = load(args)
     targets = _targets(args.targets)
-    stations = args.station
+    grid = parse_grid(args.grid, machine)
+    stations = [machine.station(s).name for s in args.station] if args.station else None
     if args.robust:
         stations = [s.name for s in machine.stations]
     reference = args.reference or next(iter(machine.schemes))
     if stations is None:
-        stations = [synthesis.critical_pose(machine, reference, radius=args.radius).station]
+        stations = [synthesis.critical_pose(machine, reference, radius=args.radius, grid=grid).station]
     poses = _poses(args)
     if poses is None:
-        crit = synthesis.critical_pose(machine, reference, radius=args.radius, stations=stations)
-        constraints = [(s, crit.per_station[machine.station(s).name]["pose"]) for s in stations]
+        crit = synthesis.critical_pose(machine, reference, radius=args.radius, stations=stations, grid=grid)
+        constraints = [(s, crit.per_station[s]["pose"]) for s in stations]
     else:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
     problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius)

@@ -7,7 +7,9 @@ from pathlib import Path
 
 from ..report.sections import pose_analysis, sensitivity_analysis, workspace_analysis
 from allocator.analysis import workspace
-from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
+from .common import (
+    add_grid, add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_grid, parse_pose,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,12 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_model(p)
     add_station_pose(p)
+    add_grid(p, "starting design of the max-error search and the station comparison")
     add_output(p)
     p.set_defaults(func=run_analyze)
 
     s = sub.add_parser(
         "sensitivity", help="Eq. (6) sensitivities, local sensitivities and variance contributions",
-        description="Workspace-averaged sensitivities (paper Eq. 6, Gauss-Legendre), their convergence, the local "
+        description="Workspace-averaged sensitivities (paper Eq. 6: tensor Gauss-Legendre while cheap, scrambled "
+        "Sobol points with a standard error beyond), their convergence, the local "
         "sensitivities at the max-error pose (or --pose) and each parameter's share of E|e|^2 for a scheme.",
         epilog="example:\n  allocator sensitivity shoe_last --scheme primary --out out/sensitivity",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -35,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_model(s)
     add_station_pose(s)
     add_scheme(s)
+    add_grid(s, "Gauss-Legendre nodes of Eq. (6) (a tensor rule)")
     add_output(s)
     s.set_defaults(func=run_sensitivity)
 
@@ -42,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_analyze(args: argparse.Namespace) -> int:
     machine = load(args)
     out = Path(args.out) if args.out else None
+    grid = parse_grid(args.grid, machine)
     if args.pose:
         pose = parse_pose(args.pose)
         machine.pose_vector(pose)
@@ -49,7 +55,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         emit(args, section.data, section.text, "analyze_pose")
         return 0
     stations = [machine.station(args.station).name] if args.station else None
-    section = workspace_analysis(machine, out, stations=stations)
+    section = workspace_analysis(machine, out, stations=stations, grid=grid)
     emit(args, section.data, section.text + "".join(f"\n  wrote {p}" for p in section.figures.values()), "analyze")
     return 0
 
@@ -57,6 +63,7 @@ def run_analyze(args: argparse.Namespace) -> int:
 def run_sensitivity(args: argparse.Namespace) -> int:
     machine = load(args)
     out = Path(args.out) if args.out else None
+    grid = parse_grid(args.grid, machine)
     if args.pose:
         pose = parse_pose(args.pose)
         machine.pose_vector(pose)
@@ -66,6 +73,6 @@ def run_sensitivity(args: argparse.Namespace) -> int:
         best = workspace.max_error_pose(machine, stations=stations)
         station, pose = best.station, best.pose
     grades = grades_from_args(machine, args)
-    section = sensitivity_analysis(machine, station, pose, grades, out)
+    section = sensitivity_analysis(machine, station, pose, grades, out, grid=grid)
     emit(args, section.data, section.text + "".join(f"\n  wrote {p}" for p in section.figures.values()), "sensitivity")
     return 0

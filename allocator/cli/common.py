@@ -48,6 +48,44 @@ def parse_grades(items: list[str] | None) -> dict[str, int]:
     return out
 
 
+def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | None:
+    """``--grid 8`` (every variable) or ``--grid x=8,y=6,c=24`` (every variable named) → counts.
+
+    ``None`` (option not given) stays ``None``: the command's default design.
+    """
+    if text is None:
+        return None
+    names = list(machine.variable_names)
+    allowed = f"allowed: one integer >= 2 for every variable, or NAME=N for each of {', '.join(names)}"
+    text = text.strip()
+    if "=" not in text:
+        try:
+            n = int(text)
+        except ValueError:
+            raise UsageError(f"--grid: found {text!r}; {allowed}") from None
+        if n < 2:
+            raise UsageError(f"--grid: found {n}; {allowed}")
+        return n
+    counts: dict[str, int] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = part.partition("=")
+        name = name.strip()
+        try:
+            if not sep or name in counts:
+                raise ValueError
+            counts[name] = int(value)
+        except ValueError:
+            raise UsageError(f"--grid: found {part!r}; {allowed}") from None
+        if name not in names:
+            raise UsageError(f"--grid: unknown variable {name!r}; {allowed}")
+        if counts[name] < 2:
+            raise UsageError(f"--grid: {name} = {counts[name]}; {allowed}")
+    missing = [n for n in names if n not in counts]
+    if missing:
+        raise UsageError(f"--grid: no count for {', '.join(missing)}; {allowed}")
+    return counts
+
+
 def load(args: argparse.Namespace) -> Machine:
     """The machine named by the MODEL argument (a path or a built-in model name)."""
     return load_model(args.model)
@@ -92,3 +130,12 @@ def add_scheme(p: argparse.ArgumentParser) -> None:
 def add_station_pose(p: argparse.ArgumentParser) -> None:
     p.add_argument("--station", metavar="N", help="station name or 1-based index")
     p.add_argument("--pose", metavar="V=VAL,...", help="joint values in model units, e.g. z=350,x=-150,c=198")
+
+
+def add_grid(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--grid", metavar="N|V=N,...",
+        help=f"{what}: N points for every variable, or V=N for each variable, e.g. --grid 8 or "
+        "--grid x=8,y=6,c=24 (default: a tensor grid under a fixed point budget, scrambled Sobol points "
+        "when no tensor grid fits)",
+    )

@@ -8,7 +8,9 @@ from allocator.synthesis import montecarlo
 from allocator import synthesis
 from ..errors import AllocatorError
 from allocator.model.tolerances import variances
-from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
+from .common import (
+    add_grid, add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_grid, parse_pose,
+)
 
 METHODS = ("exact", "mc", "paper", "qmc", "all")
 
@@ -25,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_model(p)
     add_scheme(p)
     add_station_pose(p)
+    add_grid(p, "starting design of the critical-pose search (without --pose)")
     p.add_argument("--radius", type=float, default=synthesis.DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples (default 10^6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -41,8 +44,9 @@ def where(machine, grades, args: argparse.Namespace) -> tuple[str, dict[str, flo
         pose = parse_pose(args.pose)
         machine.pose_vector(pose)  # validates the names
         return machine.station(args.station or 1).name, pose
-    stations = [args.station] if args.station else None
-    crit = synthesis.critical_pose(machine, grades, radius=args.radius, stations=stations)
+    stations = [machine.station(args.station).name] if args.station else None
+    crit = synthesis.critical_pose(machine, grades, radius=args.radius, stations=stations,
+                                   grid=parse_grid(getattr(args, "grid", None), machine))
     return crit.station, crit.pose
 
 
