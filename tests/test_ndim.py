@@ -362,3 +362,22 @@ def test_vmc_3axis_through_the_same_commands(capsys: pytest.CaptureFixture[str])
     assert alloc["optimal"] is True
     par = run_json(["pareto", "vmc_3axis", "--targets", "0.6,0.7", "--radius", "0.02"], capsys)
     assert len(par["front"]) == 2
+
+
+def test_the_readme_two_axis_example_through_the_workspace_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start = text.index("### A complete example")
+    body = text[text.index("```toml\n", start) + len("```toml\n"): text.index("```", text.index("```toml\n", start) + 7)]
+    path = tmp_path / "xy_stage.toml"
+    path.write_text(body)
+    machine = allocator.load_model(path)
+    assert list(machine.variable_names) == ["x", "y"]
+    wa = run_json(["analyze", str(path)], capsys)
+    # e is affine in each slide's travel, so e_v is convex along each: its maximum is at a corner.
+    corner_ev = max(
+        float(np.linalg.norm(allocator.error_model(machine, "probe").error(dict(zip("xy", c)), allocator.budget_vector(machine))))
+        for c in designs.corners(machine)
+    )
+    assert wa["max_pose"]["value"] == pytest.approx(corner_ev, rel=1e-9)
+    sens = run_json(["sensitivity", str(path), "--station", "1"], capsys)
+    assert sens["station"] == "probe" and sens["workspace"]["nodes"] == {"x": 12, "y": 12}

@@ -116,7 +116,7 @@ def workspace_analysis(
         lines.append(f"search design: {best.design.text()} + box corners per station; "
                      f"comparison: {comparison.design_text}")
     if pair is not None:
-        lines.append(f"error map over {pair[0]} x {pair[1]} (largest mean squared de_v/du over the workspace)")
+        lines.append(f"error map over {pair[0]} and {pair[1]} (largest mean squared de_v/du over the workspace)")
     return Section(data, "\n".join(lines), figs)
 
 
