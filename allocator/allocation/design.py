@@ -22,6 +22,8 @@ from allocator.errors import AllocatorError
 from allocator.model.machine import Component, Machine
 from allocator.model.tolerances import component_bands
 from allocator.kinematics.errormodel import error_model
+from allocator.synthesis import orientation
+from allocator.synthesis.orientation import check_angle_limit
 
 Constraint = tuple[str, dict[str, float]]
 
@@ -53,6 +55,10 @@ def _label(station: str, pose: Mapping[str, float]) -> str:
     return f"station {station} @ " + ",".join(f"{k}={v:.6g}" for k, v in pose.items())
 
 
+TILT_PREFIX = "tilt of "
+"""Prefix of a tilt constraint's name; the rest is its position constraint's name."""
+
+
 def build_problem(
     machine: Machine,
     constraints: Sequence[Constraint],
@@ -60,6 +66,7 @@ def build_problem(
     target: float,
     radius: float,
     grades: Mapping[str, Sequence[int]] | None = None,
+    angle_limit: float | None = None,
 ) -> AllocationProblem:
     """The abstract allocation problem of ``machine`` at the given (station, pose) pairs.
 
@@ -69,6 +76,12 @@ def build_problem(
         ``(station name, pose)`` pairs; the probability target must hold at each.
     grades
         Candidate grades per component; default: each component's whole range.
+    angle_limit
+        Limit θ (rad) on the tool-axis deviation. With it, every pose also carries a tilt
+        constraint, its map the tilt Jacobian scaled by ``radius / θ`` (so that it shares
+        the problem's radius), grouped with the position constraint of the same station and
+        pose: the pair must hold jointly through the product ``P_pos · P_tilt``, a lower
+        bound of the joint probability (Gaussian correlation inequality).
     """
     if not constraints:
         raise AllocatorError("allocation: no constraints; allowed: at least one (station, pose)")
@@ -95,16 +108,25 @@ def build_problem(
                     table[gi, index[p]] = (band / 6.0) ** 2
         variances.append(table)
         costs.append(np.array([component_cost(comp, g) for g in cand[c]]))
-    jacs = np.zeros((len(constraints), 3, len(parameters)))
+    m = len(constraints)
+    theta = None if angle_limit is None else check_angle_limit(angle_limit)
+    jacs = np.zeros((m if theta is None else 2 * m, 3, len(parameters)))
     for i, (st, pose) in enumerate(constraints):
         model = error_model(machine, st)
         cols = [index[p] for p in model.parameters]
         jacs[i][:, cols] = model.jacobian(pose)
+        if theta is not None:
+            jacs[m + i][:, cols] = model.tilt_jacobian(pose) * (float(radius) / theta)
+    labels = [_label(st, pose) for st, pose in constraints]
+    extra = {}
+    if theta is not None:
+        labels += [TILT_PREFIX + name for name in labels]
+        extra["groups"] = tuple(range(m)) * 2
     return AllocationProblem(
         parameters=parameters, components=names, grades=tuple(cand[c] for c in names),
         variances=tuple(variances), costs=tuple(costs), fixed_variance=np.zeros(len(parameters)),
-        jacobians=jacs, constraint_names=tuple(_label(st, pose) for st, pose in constraints),
-        radius=float(radius), target=float(target),
+        jacobians=jacs, constraint_names=tuple(labels),
+        radius=float(radius), target=float(target), **extra,
     )
 
 
@@ -123,6 +145,20 @@ class Design:
     exact_time_s: float = 0.0
     """Time in the exact search, summed over the pose rounds."""
     comparisons: dict[str, dict] = field(default_factory=dict)
+    angle_limit: float | None = None
+    """Limit on the tool-axis deviation (rad), or None for position alone."""
+    joint_monte_carlo: orientation.JointEstimate | None = None
+    """With an angle limit: P(e_v ≤ r and deviation ≤ θ) by Monte Carlo at the critical pose."""
+
+    @property
+    def p_tilt(self) -> float | None:
+        """Exact first-order P(deviation ≤ θ) at the critical pose (None without an angle limit)."""
+        return getattr(self.critical, "p_tilt", None) if self.angle_limit is not None else None
+
+    @property
+    def joint_bound(self) -> float | None:
+        """``P_pos · P_tilt`` at the critical pose, the value the target binds (None without a limit)."""
+        return getattr(self.critical, "joint_bound", None) if self.angle_limit is not None else None
 
     @property
     def grades(self) -> dict[str, int]:
@@ -151,7 +187,10 @@ class Design:
             "pose_rounds": self.pose_rounds, "solve_time_s": self.solve_time_s, "exact_time_s": self.exact_time_s,
             "allocation": self.allocation.to_dict(), "relaxation": self.relaxation,
             "comparisons": self.comparisons,
-        }
+        } | ({} if self.angle_limit is None else {
+            "angle_limit": self.angle_limit, "p_tilt": self.p_tilt, "joint_bound": self.joint_bound,
+            "joint_monte_carlo": self.joint_monte_carlo.to_dict() if self.joint_monte_carlo else None,
+        })
 
 
 def allocate(
@@ -170,6 +209,7 @@ def allocate(
     seed: int = 0,
     with_relaxation: bool = True,
     max_rounds: int = 20,
+    angle_limit: float | None = None,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -189,6 +229,11 @@ def allocate(
         Scheme whose critical pose seeds the pose set; default: the model's first scheme.
     mc_samples
         Monte Carlo check of the result on the nonlinear model; 0 skips it.
+    angle_limit
+        Limit θ (rad) on the tool-axis deviation. The target then binds the joint bound
+        ``P(e_v ≤ r) · P(deviation ≤ θ)`` (a lower bound of the joint probability by the
+        Gaussian correlation inequality) at every constraint pose, the critical-pose search
+        minimises that product, and the Monte Carlo check estimates the joint probability.
 
     Notes
     -----
@@ -198,44 +243,69 @@ def allocate(
     optimal for the final constraint set, which holds the critical pose of the result.
     """
     start = time.perf_counter()
+    theta = None if angle_limit is None else check_angle_limit(angle_limit)
     reference = reference or next(iter(machine.schemes))
+
+    def critical(grades_, stations_=None):
+        """The worst pose of what the target binds: P_pos alone, or the joint bound."""
+        if theta is None:
+            return synthesis.critical_pose(machine, grades_, radius=radius, stations=stations_)
+        return orientation.joint_critical_pose(machine, grades_, radius=radius, angle_limit=theta, stations=stations_)
+
+    def value(crit_) -> float:
+        return crit_.probability if theta is None else crit_.joint_bound
+
     if robust:
         chosen = [s.name for s in machine.stations] if stations is None else [machine.station(s).name for s in stations]
     elif stations is not None:
         chosen = [machine.station(s).name for s in stations]
     else:
-        chosen = [synthesis.critical_pose(machine, reference, radius=radius).station]
+        chosen = [critical(reference).station]
     if poses is not None:
         constraints: list[Constraint] = [(st, dict(p)) for st in chosen for p in poses]
         for _, p in constraints:
             machine.pose_vector(p)
     else:
-        crit_ref = synthesis.critical_pose(machine, reference, radius=radius, stations=chosen)
+        crit_ref = critical(reference, chosen)
         constraints = [(st, crit_ref.per_station[st]["pose"]) for st in chosen]
 
     rounds = 0
     exact_time = 0.0
     while True:
         rounds += 1
-        problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades)
+        problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
+                                angle_limit=theta)
         result = solve(problem, solver=solver, time_limit=time_limit)
         exact_time += result.solve_time_s
-        crit = synthesis.critical_pose(machine, result.grades, radius=radius, stations=chosen)
-        if poses is not None or crit.probability >= target - 1e-12 or rounds >= max_rounds:
+        crit = critical(result.grades, chosen)
+        if poses is not None or value(crit) >= target - 1e-12 or rounds >= max_rounds:
             break
         constraints.append((crit.station, crit.pose))
     if poses is not None:
         # With a user's pose list the constraint set is the definition of the problem.
-        worst = min(result.probabilities, key=result.probabilities.get)
-        i = list(result.probabilities).index(worst)
+        names = list(result.probabilities)
+        per_pose = [result.probabilities[names[i]] for i in range(len(constraints))]
+        if theta is not None:
+            per_pose = [p * result.probabilities[TILT_PREFIX + names[i]] for i, p in enumerate(per_pose)]
+        i = int(np.argmin(per_pose))
         st, p = constraints[i]
-        crit = synthesis.CriticalPose(st, p, result.probability, radius, result.grades, {})
-    mc = None
+        p_pos = result.probabilities[names[i]]
+        if theta is None:
+            crit = synthesis.CriticalPose(st, p, p_pos, radius, result.grades, {})
+        else:
+            crit = orientation.JointCriticalPose(
+                st, p, p_pos, radius, result.grades, {}, angle_limit=theta,
+                p_tilt=result.probabilities[TILT_PREFIX + names[i]], joint_bound=per_pose[i])
+    mc = joint_mc = None
     if mc_samples:
         mc = montecarlo.simulate(machine, result.grades, station=crit.station, pose=crit.pose,
                                  radius=radius, samples=mc_samples, seed=seed)
+        if theta is not None:
+            joint_mc = orientation.joint_monte_carlo(machine, result.grades, station=crit.station, pose=crit.pose,
+                                                     radius=radius, angle_limit=theta, samples=mc_samples, seed=seed)
     relaxation = None
     if with_relaxation:
         rel = relax(problem, discrete=result)
         relaxation = rel.to_dict() if hasattr(rel, "to_dict") else dict(rel.__dict__)
-    return Design(result, constraints, crit, rounds, mc, relaxation, time.perf_counter() - start, exact_time)
+    return Design(result, constraints, crit, rounds, mc, relaxation, time.perf_counter() - start, exact_time,
+                  angle_limit=theta, joint_monte_carlo=joint_mc)
