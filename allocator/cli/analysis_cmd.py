@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..report.sections import pose_analysis, sensitivity_analysis, workspace_analysis
+from ..report.sections import orientation_analysis, pose_analysis, sensitivity_analysis, workspace_analysis
 from allocator.analysis import workspace
 from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
 
@@ -50,7 +50,13 @@ def run_analyze(args: argparse.Namespace) -> int:
         return 0
     stations = [machine.station(args.station).name] if args.station else None
     section = workspace_analysis(machine, out, stations=stations)
-    emit(args, section.data, section.text + "".join(f"\n  wrote {p}" for p in section.figures.values()), "analyze")
+    # Fig. 3(b): the tool frame's angular error through the max-error pose of the workspace.
+    mp = section.data["max_pose"]
+    orient = orientation_analysis(machine, out, station=mp["station"], fixed=mp["pose"])
+    section.data.update(orient.data)
+    section.figures.update(orient.figures)
+    text = section.text + "\n" + orient.text
+    emit(args, section.data, text + "".join(f"\n  wrote {p}" for p in section.figures.values()), "analyze")
     return 0
 
 

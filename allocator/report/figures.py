@@ -17,6 +17,7 @@ from allocator.errors import AllocatorError
 
 if TYPE_CHECKING:
     from allocator.analysis.sensitivity import Convergence, Sensitivity, VarianceContributions
+    from allocator.analysis.orientation import OrientationSweep
     from allocator.analysis.workspace import ErrorMap, StationComparison, Sweep
 
 _COLOURS = {"x": "tab:blue", "y": "tab:orange", "z": "tab:green", "v": "black"}
@@ -79,6 +80,40 @@ def fig3(sweep_c: "Sweep", path: str | Path) -> Path:
         for ax in (a, b):
             ax.set_xticks(np.arange(0, 361, 45))
     fig.suptitle(f"Error vs {sweep_c.variable} ({_fixed_text(sweep_c.fixed)})", fontsize=10)
+    return _save(fig, path)
+
+
+def fig3b_orientation(sweep: "OrientationSweep", path: str | Path) -> Path:
+    """Angular error of the tool frame against one variable (the paper's Fig. 3(b)).
+
+    (a) ε_x, ε_y, ε_z (µrad, part frame) with the maxima of ε_x and ε_y marked;
+    (b) the tool-axis deviation (µrad).
+    """
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    urad = sweep.eps * 1e6
+    for j, k in enumerate(("x", "y", "z")):
+        a.plot(sweep.values, urad[:, j], color=_COLOURS[k], label=f"$\\varepsilon_{k}$")
+    for j, k in enumerate(("x", "y")):
+        i = int(np.argmax(urad[:, j]))
+        a.plot(sweep.values[i], urad[i, j], "o", color=_COLOURS[k],
+               label=f"max $\\varepsilon_{k}$ at {sweep.values[i]:.0f} {sweep.unit}")
+    a.axhline(0.0, color="0.6", lw=0.6)
+    a.set_xlabel(f"{sweep.variable} ({sweep.unit})")
+    a.set_ylabel("orientation error (µrad)")
+    a.set_title(f"(a) angular error of the tool frame, station {sweep.station}", fontsize=10)
+    a.grid(alpha=0.3)
+    a.legend(loc="best", fontsize=8)
+    b.plot(sweep.values, sweep.deviation * 1e6, color=_COLOURS["v"], label="tool-axis deviation")
+    b.set_xlabel(f"{sweep.variable} ({sweep.unit})")
+    b.set_ylabel("deviation (µrad)")
+    b.set_title("(b) angle between actual and nominal tool axis", fontsize=10)
+    b.grid(alpha=0.3)
+    b.legend(loc="best", fontsize=8)
+    if sweep.unit == "deg" and sweep.values.min() >= 0 and sweep.values.max() <= 360:
+        for ax in (a, b):
+            ax.set_xticks(np.arange(0, 361, 45))
+    fig.suptitle(f"Orientation error vs {sweep.variable} ({_fixed_text(sweep.fixed)})", fontsize=10)
     return _save(fig, path)
 
 

@@ -20,7 +20,7 @@ from allocator.report.io import write_json, write_text
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
-from .sections import sensitivity_analysis, workspace_analysis
+from .sections import orientation_analysis, sensitivity_analysis, workspace_analysis
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
@@ -71,7 +71,28 @@ def _table1_markdown(rows: dict[str, Any], target: float) -> str:
     return head + "\n".join(body) + "\n\n" + paper_runs + "\n"
 
 
-def _findings(ws: dict, sens: dict, rows: dict) -> list[tuple[str, str, str]]:
+FIG3B_ANGLES = (126.0, 144.0)
+"""The paper's Fig. 3(b): part angles (deg) of the maximal x and y angular errors."""
+
+
+def _fig3b_finding(orient: dict) -> tuple[str, str, str]:
+    """The paper's Fig. 3(b) statement against the model's orientation sweep."""
+    sw = orient["orientation_sweep"]
+    mx = sw["maxima"]
+    ax, ay = mx["x"]["at_max"], mx["y"]["at_max"]
+    # A rigid rotation about the table axis turns ε_x into ε_y a quarter turn later, so the
+    # maxima of the two components lie 90° apart whatever the error values are.
+    gap = abs((ay - ax + 180.0) % 360.0 - 180.0)
+    near = all(abs((a - b + 180.0) % 360.0 - 180.0) <= 5.0 for a, b in zip((ax, ay), FIG3B_ANGLES))
+    model = (f"max ε_x at {sw['variable']} = {ax:.0f}°, max ε_y at {ay:.0f}° ({gap:.0f}° apart); "
+             f"{mx['x']['max_rad'] * 1e6:.1f} / {mx['y']['max_rad'] * 1e6:.1f} µrad")
+    verdict = "reproduced" if near else (
+        "not reproduced (phase set by unpublished signs; the model's maxima are a quarter turn apart, "
+        "the paper's 18°)" if abs(gap - 90.0) < 5.0 else "not reproduced")
+    return ("Fig. 3(b): x and y angle errors maximal at part angles 126° and 144°", model, verdict)
+
+
+def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> list[tuple[str, str, str]]:
     """Paper claim | this model | verdict, computed from the results."""
     mp = ws["max_pose"]
     largest = ws["stations"]["largest_station"]
@@ -93,6 +114,8 @@ def _findings(ws: dict, sens: dict, rows: dict) -> list[tuple[str, str, str]]:
         ("linear sensitivities t1a2y, a2a1y, b1oy largest", ", ".join(lin_top), "partly (see notes)"),
         ("angular sensitivities a2a1z, a1oy largest", ", ".join(ang_top), "partly (see notes)"),
     ]
+    if orient is not None and orient.get("orientation_sweep", {}).get("unit") == "deg":
+        out.insert(4, _fig3b_finding(orient))
     if "way1" in rows and "way2" in rows:
         w1, w2 = rows["way1"]["exact"], rows["way2"]["exact"]
         out.append(("Way 1 = 0.6592 < 0.667 (fails)", f"{w1:.4f}", "reproduced" if w1 < paper.TARGET else "not reproduced"))
@@ -121,10 +144,13 @@ def reproduce(
     ws = workspace_analysis(machine, fig_dir)
     mp = ws.data["max_pose"]
     log("  " + ws.text.replace("\n", "\n  "))
+    orient = orientation_analysis(machine, fig_dir, station=mp["station"], fixed=mp["pose"])
+    log("  " + orient.text.replace("\n", "\n  "))
     log("sensitivity (paper §3.2) ...")
     sens = sensitivity_analysis(machine, mp["station"], mp["pose"], "primary", fig_dir)
     log("  " + sens.text.replace("\n", "\n  "))
     results["workspace"], results["sensitivity"] = ws.data, sens.data
+    results["orientation"] = orient.data
     results["sensitivity_text"] = sens.text
 
     log("accuracy synthesis (paper §4) ...")
@@ -135,7 +161,7 @@ def reproduce(
     deltas, ev = montecarlo.sample_errors(machine, "primary", station=crit.station, pose=crit.pose,
                                           samples=100_000, seed=seed)
     pick = [p for p in deltas if p.endswith((".ey", ".az"))][:6]
-    figs = dict(ws.figures, **sens.figures)
+    figs = dict(ws.figures, **orient.figures, **sens.figures)
     figs["fig7_parameters"] = str(figures.histogram_parameters({p: deltas[p] for p in pick}, fig_dir / "fig7_parameter_samples.png"))
     figs["fig8_volumetric"] = str(figures.histogram_volumetric(ev, radius, fig_dir / "fig8_volumetric_samples.png"))
     for name, r in rows.items():
@@ -160,7 +186,7 @@ def reproduce(
     log(f"  optimum {best.grades} cost {best.cost:.1f} P {best.probability:.4f} (optimal: {best.optimal})")
     log(f"  robust  {robust.grades} cost {robust.cost:.1f} P {robust.probability:.4f}")
 
-    findings = _findings(ws.data, sens.data, rows)
+    findings = _findings(ws.data, sens.data, rows, orient.data)
     results["findings"] = [dict(claim=c, model=m, verdict=v) for c, m, v in findings]
     results["figures"] = {k: str(Path(v).relative_to(out)) for k, v in figs.items()}
     results["elapsed_s"] = time.perf_counter() - t0
@@ -204,6 +230,7 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         f"(paper: chain 1, z at the top, c = 198°, 0.3434 mm under its own, unpublished, error values).",
         "",
         f"![Fig. 3]({f.get('fig3_angle', '')})",
+        f"![Fig. 3(b)]({f.get('fig3b_orientation', '')})",
         f"![Fig. 4]({f.get('fig4_lengths', '')})",
         f"![Fig. 5]({f.get('fig5_stations', '')})",
         f"![error map]({f.get('error_map', '')})",

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 from allocator.report import figures
 from allocator.analysis import sensitivity
+from allocator.analysis import orientation
 from allocator.analysis import workspace
 from ..model.machine import Machine
 from allocator.model.tolerances import budget_vector
@@ -41,12 +42,47 @@ def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> 
         "first_order_error": dict(zip("xyz", (model.jacobian(pose) @ model.delta_vector(delta)).tolist())),
         "jacobian": model.jacobian_by_name(pose),
     }
+    # Orientation of the tool frame, exact at the budget vector like `error` (rad, part frame).
+    eps = model.orientation_error(pose, delta)
+    dev = model.tool_axis_deviation(pose, delta)
+    data["orientation_error"] = eps.tolist()
+    data["orientation_jacobian"] = model.orientation_jacobian_by_name(pose)
+    data["tool_axis_deviation"] = float(dev)
     text = (
         f"station {data['station']} at {_fmt_pose(pose)} (budget: scheme {machine.budget.scheme}, "
         f"{machine.budget.fraction:g} x half band)\n"
-        f"  e = ({err[0]:+.5f}, {err[1]:+.5f}, {err[2]:+.5f}) mm   e_v = {data['volumetric_error']:.5f} mm"
+        f"  e = ({err[0]:+.5f}, {err[1]:+.5f}, {err[2]:+.5f}) mm   e_v = {data['volumetric_error']:.5f} mm\n"
+        f"  orientation error = ({eps[0] * 1e6:+.3f}, {eps[1] * 1e6:+.3f}, {eps[2] * 1e6:+.3f}) urad   "
+        f"tool-axis deviation = {dev * 1e6:.3f} urad"
     )
     return Section(data, text)
+
+
+def orientation_analysis(
+    machine: Machine, out: Path | None, *, station: str | None = None, fixed: Mapping[str, float] | None = None,
+    variable: str | None = None,
+) -> Section:
+    """Angular error of the tool frame along one variable (the paper's Fig. 3(b)), budget vector.
+
+    ``station`` defaults to the first; ``fixed`` holds the other variables (default: that
+    station's max-error pose); ``variable`` defaults to the last angle variable, else the first.
+    """
+    st = machine.station(station if station is not None else 1).name
+    sw = orientation.orientation_sweep(machine, st, variable, fixed=fixed)
+    figs: dict[str, str] = {}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        figs["fig3b_orientation"] = str(figures.fig3b_orientation(sw, out / f"fig3b_orientation_vs_{sw.variable}.png"))
+    mx = sw.maxima()
+    u = sw.unit
+    text = "\n".join([
+        f"orientation error along {sw.variable}, station {sw.station} ({_fmt_pose(sw.fixed)}):",
+        f"  max eps_x {mx['x']['max_rad'] * 1e6:.2f} urad at {sw.variable} = {mx['x']['at_max']:.4g} {u}; "
+        f"max eps_y {mx['y']['max_rad'] * 1e6:.2f} urad at {mx['y']['at_max']:.4g} {u}; "
+        f"eps_z {mx['z']['min_rad'] * 1e6:.2f}..{mx['z']['max_rad'] * 1e6:.2f} urad",
+        f"  max tool-axis deviation {mx['tilt']['max_rad'] * 1e6:.2f} urad at {mx['tilt']['at_max']:.4g} {u}",
+    ])
+    return Section({"orientation_sweep": sw.to_dict()}, text, figs)
 
 
 def workspace_analysis(machine: Machine, out: Path | None, *, stations: list[str] | None = None) -> Section:
