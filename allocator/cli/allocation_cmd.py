@@ -12,7 +12,8 @@ from allocator.report import figures_allocation
 from allocator import synthesis
 from ..allocation import best_probability_within_budget, pareto_front
 from ..errors import AllocatorError
-from .common import add_model, add_output, emit, load, parse_pose
+from allocator.synthesis import orientation
+from .common import add_angle_limit, add_model, add_output, angle_limit_from_args, emit, load, parse_pose
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -26,6 +27,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", metavar="SCHEME", help="scheme whose critical pose seeds the pose set (default: the first)")
     p.add_argument("--solver", choices=("HIGHS", "SCIPY"), default="HIGHS", help="MILP solver (default HIGHS; SCIPY is the fallback)")
     p.add_argument("--time-limit", type=float, default=60.0, help="seconds per MILP solve (default 60)")
+    add_angle_limit(p)
     add_output(p)
 
 
@@ -61,13 +63,22 @@ def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
 
 
 def compare_schemes(machine, result: design.Design, radius: float) -> dict[str, dict]:
-    """Cost and exact P (at each scheme's own critical pose over the same stations) of the named schemes."""
+    """Cost and exact P (at each scheme's own critical pose over the same stations) of the named schemes.
+
+    With an angle limit the critical pose is that of the joint bound, which is added.
+    """
     stations = sorted({s for s, _ in result.constraints})
     out = {}
     for name, grades in machine.schemes.items():
-        crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations)
+        if result.angle_limit is None:
+            crit = synthesis.critical_pose(machine, name, radius=radius, stations=stations)
+        else:
+            crit = orientation.joint_critical_pose(machine, name, radius=radius, angle_limit=result.angle_limit,
+                                                   stations=stations)
         out[name] = {"grades": dict(grades), "cost": design.scheme_cost(machine, grades),
                      "probability": crit.probability, "station": crit.station, "pose": crit.pose}
+        if result.angle_limit is not None:
+            out[name].update({"p_tilt": crit.p_tilt, "joint_bound": crit.joint_bound})
     return out
 
 
@@ -75,17 +86,20 @@ def run_allocate(args: argparse.Namespace) -> int:
     machine = load(args)
     if not 0 < args.target < 1:
         raise AllocatorError(f"--target: found {args.target}; allowed: a probability strictly between 0 and 1")
+    theta = angle_limit_from_args(args)
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=args.station, poses=_poses(args),
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
-        mc_samples=args.samples, seed=args.seed,
+        mc_samples=args.samples, seed=args.seed, angle_limit=theta,
     )
     res.comparisons = compare_schemes(machine, res, args.radius)
     data = res.to_dict()
     a = res.allocation
     rel = res.relaxation or {}
+    what = (f"P(e_v <= {args.radius:g} mm)" if theta is None else
+            f"P(e_v <= {args.radius:g} mm) * P(deviation <= {theta * 1e6:g} urad)")
     lines = [
-        f"least-cost grades for P(e_v <= {args.radius:g} mm) >= {args.target:g}"
+        f"least-cost grades for {what} >= {args.target:g}"
         f" ({'every station' if args.robust else 'stations ' + ', '.join(sorted({s for s, _ in res.constraints}))}):",
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
@@ -93,17 +107,26 @@ def run_allocate(args: argparse.Namespace) -> int:
         f"  optimal: {res.optimal} ({a.status}; {a.iterations} MILP solves, cuts {a.cuts}, {len(res.constraints)} poses, "
         f"{res.exact_time_s:.2f} s exact search over {res.pose_rounds} pose round(s), {res.solve_time_s:.2f} s in all)",
     ]
+    if theta is not None:
+        lines.append(f"  P_tilt {res.p_tilt:.4f}, joint bound P * P_tilt {res.joint_bound:.4f} at that pose")
     if res.monte_carlo:
         mc = res.monte_carlo
         lines.append(f"  Monte Carlo (nonlinear, {mc.samples:,d} samples, seed {mc.seed}): P {mc.p:.4f} "
                      f"[{mc.ci[0]:.4f}, {mc.ci[1]:.4f}]")
+    if res.joint_monte_carlo:
+        jm = res.joint_monte_carlo
+        lines.append(f"  joint Monte Carlo (nonlinear, {jm.samples:,d} samples, seed {jm.seed}): P(e_v <= r and deviation <= theta) {jm.p:.4f} "
+                     f"[{jm.ci[0]:.4f}, {jm.ci[1]:.4f}]")
     if rel:
         lines.append(f"  continuous relaxation: lower bound {rel.get('lower_bound', float('nan')):.1f}, "
                      f"continuous optimum {rel.get('continuous_cost', float('nan')):.1f}")
-    lines.append("  named schemes (cost, exact P at their own critical pose):")
+    lines.append("  named schemes (cost, exact P at their own critical pose"
+                 + (", joint bound):" if theta is not None else "):"))
     for name, c in res.comparisons.items():
-        ok = "meets" if c["probability"] >= args.target else "fails"
-        lines.append(f"    {name:16s} cost {c['cost']:8.1f}  P {c['probability']:.4f}  {ok}; "
+        bound = c["probability"] if theta is None else c["joint_bound"]
+        ok = "meets" if bound >= args.target else "fails"
+        lines.append(f"    {name:16s} cost {c['cost']:8.1f}  P {c['probability']:.4f}  "
+                     + ("" if theta is None else f"bound {c['joint_bound']:.4f}  ") + f"{ok}; "
                      f"optimum saves {c['cost'] - res.cost:+.1f}")
     emit(args, data, "\n".join(lines), "allocate")
     return 0
@@ -126,27 +149,42 @@ def _targets(text: str) -> list[float]:
 def run_pareto(args: argparse.Namespace) -> int:
     machine = load(args)
     targets = _targets(args.targets)
+    theta = angle_limit_from_args(args)
+
+    def critical(grades, stations_=None):
+        if theta is None:
+            return synthesis.critical_pose(machine, grades, radius=args.radius, stations=stations_)
+        return orientation.joint_critical_pose(machine, grades, radius=args.radius, angle_limit=theta, stations=stations_)
+
     stations = args.station
     if args.robust:
         stations = [s.name for s in machine.stations]
     reference = args.reference or next(iter(machine.schemes))
     if stations is None:
-        stations = [synthesis.critical_pose(machine, reference, radius=args.radius).station]
+        stations = [critical(reference).station]
     poses = _poses(args)
     if poses is None:
-        crit = synthesis.critical_pose(machine, reference, radius=args.radius, stations=stations)
+        crit = critical(reference, stations)
         constraints = [(s, crit.per_station[machine.station(s).name]["pose"]) for s in stations]
     else:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
-    problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius)
+    problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius, angle_limit=theta)
     front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit)
     schemes = {}
     for name, grades in machine.schemes.items():
-        probs = [synthesis.probability(machine, name, station=s, pose=p, radius=args.radius) for s, p in constraints]
+        if theta is None:
+            probs = [synthesis.probability(machine, name, station=s, pose=p, radius=args.radius) for s, p in constraints]
+        else:
+            probs = [orientation.joint_bound(machine, name, station=s, pose=p, radius=args.radius,
+                                             angle_limit=theta)["p_joint_bound"] for s, p in constraints]
         schemes[name] = {"cost": design.scheme_cost(machine, grades), "probability": min(probs)}
     data = {"radius": args.radius, "constraints": [{"station": s, "pose": p} for s, p in constraints],
             "front": [pt.to_dict() for pt in front], "schemes": schemes}
-    lines = [f"least cost against target (P(e_v <= {args.radius:g} mm), {len(constraints)} constraint pose(s)):"]
+    what = f"P(e_v <= {args.radius:g} mm)"
+    if theta is not None:
+        data["angle_limit"] = theta
+        what += f" * P(deviation <= {theta * 1e6:g} urad), the joint bound"
+    lines = [f"least cost against target ({what}, {len(constraints)} constraint pose(s)):"]
     for pt in front:
         if pt.feasible:
             lines.append(f"  p* {pt.target:.4f}: cost {pt.cost:8.1f}  P {pt.result.probability:.4f}  "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any, Mapping
@@ -92,3 +93,42 @@ def add_scheme(p: argparse.ArgumentParser) -> None:
 def add_station_pose(p: argparse.ArgumentParser) -> None:
     p.add_argument("--station", metavar="N", help="station name or 1-based index")
     p.add_argument("--pose", metavar="V=VAL,...", help="joint values in model units, e.g. z=350,x=-150,c=198")
+
+
+# Units of --angle-limit, as "units per rad" (dividing keeps 20urad exactly 2e-05 rad). A
+# bare number is refused: µrad, arcsec and deg differ by orders of magnitude and a silent
+# default unit would be a trap.
+ANGLE_UNITS = {
+    "rad": 1.0, "mrad": 1e3, "urad": 1e6, "µrad": 1e6,
+    "deg": 180.0 / math.pi, "arcmin": 10800.0 / math.pi, "arcsec": 648000.0 / math.pi,
+}
+
+
+def parse_angle(text: str, option: str = "--angle-limit") -> float:
+    """``"20urad"``, ``"0.02mrad"``, ``"5arcsec"``, ``"0.001deg"``, ``"1e-5rad"`` → rad (positive)."""
+    raw = text.strip()
+    for unit in sorted(ANGLE_UNITS, key=len, reverse=True):
+        if raw.endswith(unit):
+            number = raw[: -len(unit)].strip()
+            try:
+                value = float(number) / ANGLE_UNITS[unit]
+            except ValueError:
+                break
+            if value > 0 and value < float("inf"):
+                return value
+            break
+    raise UsageError(
+        f"{option}: found {text!r}; allowed: a positive angle with its unit, e.g. 20urad, 0.02mrad, 5arcsec, "
+        "0.001deg or 1e-5rad (units: " + ", ".join(ANGLE_UNITS) + ")"
+    )
+
+
+def add_angle_limit(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--angle-limit", metavar="ANGLE", type=str, default=None,
+                   help="also limit the tool-axis deviation, with a unit: 20urad, 0.02mrad, 5arcsec, 0.001deg, 1e-5rad")
+
+
+def angle_limit_from_args(args: argparse.Namespace) -> float | None:
+    """``--angle-limit`` in rad, or None when not given."""
+    text = getattr(args, "angle_limit", None)
+    return None if text is None else parse_angle(text)

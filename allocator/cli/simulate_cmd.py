@@ -8,7 +8,9 @@ from allocator.synthesis import montecarlo
 from allocator import synthesis
 from ..errors import AllocatorError
 from allocator.model.tolerances import variances
-from .common import add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_pose
+from allocator.synthesis import orientation
+from .common import (add_angle_limit, add_model, add_output, add_scheme, add_station_pose, angle_limit_from_args, emit,
+                     grades_from_args, load, parse_pose)
 
 METHODS = ("exact", "mc", "paper", "qmc", "all")
 
@@ -31,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=METHODS, default="exact", help="exact | mc | paper (827 x 9) | qmc | all")
     p.add_argument("--distribution", choices=("normal", "uniform"), default="normal",
                    help="parameter distribution: normal with sigma = t/6 (default) or uniform over the band")
+    add_angle_limit(p)
     add_output(p)
     p.set_defaults(func=run)
 
@@ -51,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     grades = grades_from_args(machine, args)
     if args.samples < 1:
         raise AllocatorError(f"--samples: found {args.samples}; allowed: a positive integer")
+    theta = angle_limit_from_args(args)
     station, pose = where(machine, grades, args)
     exact = synthesis.probability(machine, grades, station=station, pose=pose, radius=args.radius,
                                   distribution=args.distribution)
@@ -80,5 +84,26 @@ def run(args: argparse.Namespace) -> int:
         # Flat keys for the single-method case: p, ci, samples, seed.
         only = data[methods[0]]
         data.update({k: only[k] for k in ("p", "ci", "samples", "seed")})
+    if theta is not None:
+        lines += _orientation(machine, grades, station, pose, theta, bool(methods), args, data)
     emit(args, data, "\n".join(lines), "simulate")
     return 0
+
+
+def _orientation(machine, grades, station, pose, theta, with_mc, args, data) -> list[str]:
+    """``--angle-limit``: P_tilt, the correlation bound and (with Monte Carlo) the joint MC, at the same pose."""
+    b = orientation.joint_bound(machine, grades, station=station, pose=pose, radius=args.radius, angle_limit=theta,
+                                distribution=args.distribution)
+    data.update({"angle_limit": theta, "p_tilt": b["p_tilt"], "p_joint_bound": b["p_joint_bound"]})
+    lines = [f"  tool-axis deviation <= {theta * 1e6:g} urad: exact first order P_tilt = {b['p_tilt']:.6f}; "
+             f"joint bound P * P_tilt = {b['p_joint_bound']:.6f} (Gaussian correlation inequality)"]
+    if with_mc:
+        est = orientation.joint_monte_carlo(machine, grades, station=station, pose=pose, radius=args.radius,
+                                            angle_limit=theta, samples=args.samples, seed=args.seed,
+                                            distribution=args.distribution)
+        data["p_joint_mc"] = est.p
+        data["p_joint_mc_ci"] = list(est.ci)
+        data["joint_mc"] = est.to_dict()
+        lines.append(f"  joint mc ({est.samples:,d} samples, seed {est.seed}): P(e_v <= r and deviation <= theta) = "
+                     f"{est.p:.4f}  95% CI [{est.ci[0]:.4f}, {est.ci[1]:.4f}]  {est.elapsed_s:.2f} s")
+    return lines
