@@ -170,7 +170,11 @@ class Design:
 
     @property
     def probability(self) -> float:
-        """The exact P at the chosen grades' own critical pose (over the stations considered)."""
+        """The exact P(e_v ≤ r) at the chosen grades' own critical pose (over the stations considered).
+
+        With an angle limit the critical pose is that of the joint bound; P(e_v ≤ r) is at
+        least the joint bound there and at every other pose the search covers.
+        """
         return self.critical.probability
 
     @property
