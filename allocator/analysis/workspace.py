@@ -13,9 +13,8 @@ points: a tensor grid while it fits, scrambled Sobol points beyond), and ``grid=
 them. :func:`influence` ranks the variables by a measured criterion, so that an error map
 can be drawn over the two that matter most.
 
-The model gives the position of the tool point only, so the paper's Fig. 3(b) (angular
-error of the tool frame relative to the part) is not reproduced here: it would need the
-rotation part of the chain, which the error model does not carry.
+The angular error of the tool frame (the paper's Fig. 3(b)) has its own sweep in
+:mod:`allocator.analysis.orientation`.
 
 Poses in results are in model units (mm, degrees); internally mm and rad.
 """

@@ -1,6 +1,6 @@
 """``allocator report``: the whole study of any machine model in one folder.
 
-Workspace analysis, sensitivity, the synthesis of every named scheme, the least-cost
+Workspace analysis, the orientation of the tool frame, sensitivity, the synthesis of every named scheme, the least-cost
 allocation with the named schemes beside it, and the Pareto front; ``report.md``,
 ``results.json`` and the figures. A model without cost models gets every section but the
 allocation, and the report says why. The folder is built aside and moved into place when
@@ -22,7 +22,7 @@ from allocator.model import load_model
 from allocator.model.machine import Machine
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import StagedFolder, write_json, write_text
-from allocator.report.sections import sensitivity_analysis, workspace_analysis
+from allocator.report.sections import orientation_analysis, sensitivity_analysis, workspace_analysis
 from allocator.synthesis import montecarlo
 
 DEFAULT_TARGET = 0.667
@@ -119,6 +119,9 @@ def study(
         ws = workspace_analysis(machine, fig_dir)
         log("  " + ws.text.replace("\n", "\n  "))
         mp = ws.data["max_pose"]
+        log("orientation of the tool frame ...")
+        orient = orientation_analysis(machine, fig_dir, station=mp["station"], fixed=mp["pose"])
+        log("  " + orient.text.replace("\n", "\n  "))
         log("sensitivity ...")
         sens = sensitivity_analysis(machine, mp["station"], mp["pose"], machine.budget.scheme, fig_dir)
         log("  " + sens.text.replace("\n", "\n  "))
@@ -131,8 +134,9 @@ def study(
                                              mc_samples=mc_samples)
         log("  " + (allocation.get("skipped") or
                     f"optimum {_grades(allocation['design']['grades'])} cost {allocation['design']['cost']:.1f}"))
-        figs = {**ws.figures, **sens.figures, **alloc_figs}
-        results.update(workspace=ws.data, workspace_text=ws.text, sensitivity=sens.data,
+        figs = {**ws.figures, **orient.figures, **sens.figures, **alloc_figs}
+        results.update(workspace=ws.data, workspace_text=ws.text, orientation=orient.data,
+                       orientation_text=orient.text, sensitivity=sens.data,
                        sensitivity_text=sens.text, schemes=schemes, allocation=allocation,
                        figures={k: str(Path(v).relative_to(stage)) for k, v in figs.items()})
         results["elapsed_s"] = time.perf_counter() - t0
@@ -165,16 +169,28 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
         "```",
         results["workspace_text"],
         "```",
-        *[f"![{k}]({v})" for k, v in f.items() if not k.startswith(("fig6", "variance", "convergence", "pareto"))],
+        *[f"![{k}]({v})" for k, v in f.items()
+          if not k.startswith(("fig3b", "fig6", "variance", "convergence", "pareto"))],
         "",
-        "## 2. Sensitivity (Eq. 6) and variance contributions",
+        "## 2. Orientation of the tool frame",
+        "",
+        "The exact orientation error ε = log(R_act R_nomᵀ)^∨ of the tool frame seen from the part, and the "
+        "tool-axis deviation (the angle between actual and nominal tool axis), along one variable through the "
+        "max-error pose, at the same error vector.",
+        "",
+        "```",
+        results["orientation_text"],
+        "```",
+        *[f"![{k}]({v})" for k, v in f.items() if k.startswith("fig3b")],
+        "",
+        "## 3. Sensitivity (Eq. 6) and variance contributions",
         "",
         "```",
         results["sensitivity_text"],
         "```",
         *[f"![{k}]({v})" for k, v in f.items() if k.startswith(("fig6", "variance", "convergence"))],
         "",
-        "## 3. Synthesis of the named schemes",
+        "## 4. Synthesis of the named schemes",
         "",
         "Each scheme at its own statistically critical pose (the pose of least P over every station).",
         "",
@@ -188,7 +204,7 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
         lines.append(f"| {name} | {_grades(r['grades'])} | {cost} | {r['critical']['station']} | "
                      f"{_pose(r['critical']['pose'])} | {r['exact']:.4f} | {mc_text} | "
                      f"{'yes' if r['exact'] >= target else 'no'} |")
-    lines += ["", "## 4. Least-cost grades", ""]
+    lines += ["", "## 5. Least-cost grades", ""]
     alloc = results["allocation"]
     if "skipped" in alloc:
         lines.append(f"Not computed: {alloc['skipped']}.")
