@@ -73,7 +73,7 @@ def emit(args: argparse.Namespace, data: Mapping[str, Any], text: str, name: str
 
 
 def add_model(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", metavar="MODEL", help="model file (TOML) or a built-in model name: shoe_last, vmc_3axis")
+    p.add_argument("model", metavar="MODEL", help="model file (TOML) or a built-in model name: shoe_last, vmc_3axis, five_axis")
 
 
 def add_output(p: argparse.ArgumentParser) -> None:

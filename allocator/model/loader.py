@@ -65,7 +65,7 @@ def load_model(path: str | Path) -> Machine:
     ----------
     path
         Path of a TOML model file, or the name of a built-in model (``"shoe_last"``,
-        ``"vmc_3axis"``).
+        ``"vmc_3axis"``, ``"five_axis"``).
 
     Returns
     -------
