@@ -345,3 +345,25 @@ def test_allocate_vmc_3axis_from_the_cli(capsys: pytest.CaptureFixture) -> None:
     problem = build_problem(vmc, [(crit["station"], crit["pose"])], target=0.667, radius=0.05)
     oracle = brute_force(problem)
     assert oracle is not None and data["cost"] <= oracle.cost * (1 + 1e-12)
+
+
+def test_the_readme_describes_the_file_as_it_is(raw: dict) -> None:
+    """The README's five_axis table (bodies, parents, joints, offsets, pos slots) matches the file."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = text.split("### A 5-axis machine (`five_axis`)", 1)[1].split("\n## ", 1)[0]
+    rows = [r for r in section.splitlines() if re.match(r"\| `\w+` \| `\w+` \|", r)]
+    assert {re.match(r"\| `(\w+)`", r).group(1) for r in rows} == set(raw["bodies"])
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        body = raw["bodies"][cells[0].strip("`")]
+        assert cells[1].strip("`") == body["parent"], row
+        assert cells[2].split()[0] == body["joint"], row
+        offset = [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", cells[3])]
+        assert offset == [float(v) for v in body.get("translation", [0, 0, 0])], row
+        pos = re.search(r"pos = \[([^\]]*)\]", cells[4])
+        stated = re.findall(r'"(\w+)"', pos.group(1)) if pos else []
+        assert stated == body.get("errors", {}).get("pos", []), row
+    for name in builtin_models():  # every built-in model is named in the model-format section
+        assert f"`{name}`" in text.split("## Model file format", 1)[1].split("### The sections", 1)[0]
