@@ -367,3 +367,21 @@ def test_the_readme_describes_the_file_as_it_is(raw: dict) -> None:
         assert stated == body.get("errors", {}).get("pos", []), row
     for name in builtin_models():  # every built-in model is named in the model-format section
         assert f"`{name}`" in text.split("## Model file format", 1)[1].split("### The sections", 1)[0]
+
+
+def test_allocation_on_the_whole_lattice_meets_the_target_and_is_locally_least(machine: Machine) -> None:
+    """The file's own grade ranges (4^13 assignments): too many to enumerate, so two checks
+    that need no solver: P meets the target, and no single component can be loosened by
+    one grade without missing it (else that cheaper assignment would beat the optimum)."""
+    target, radius = 0.9, 0.025
+    design = allocator.allocate(machine, poses=[POSE], target=target, radius=radius,
+                                mc_samples=0, with_relaxation=False)
+    assert design.optimal
+    p = allocator.probability(machine, design.grades, station="spindle", pose=POSE, radius=radius)
+    assert p >= target and p == pytest.approx(design.probability, abs=1e-12)
+    for name, g in design.grades.items():
+        if g < machine.components[name].grades[1]:
+            looser = {**design.grades, name: g + 1}
+            assert allocator.probability(machine, looser, station="spindle", pose=POSE, radius=radius) < target, name
+    assert allocator.probability(machine, "standard", station="spindle", pose=POSE, radius=radius) < target
+    assert design.cost < allocator.allocation.design.scheme_cost(machine, machine.schemes["precision"])
