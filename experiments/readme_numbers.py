@@ -1,0 +1,195 @@
+"""The README's result tables and performance figures, written from the committed records.
+
+Every number the README states about results or speed sits between a pair of markers
+``<!-- numbers:NAME -->`` … ``<!-- /numbers:NAME -->`` and is rendered here from a record
+under ``experiments/results/``: ``reproduce.json`` (the summary of an ``allocator
+reproduce`` run) and the benchmark records. ``tests/test_readme_numbers.py`` fails when the
+README and this rendering disagree, and when the reproduce record disagrees with what the
+code computes now.
+
+Usage::
+
+    python experiments/readme_numbers.py record      # run reproduce, save experiments/results/reproduce.json
+    python experiments/readme_numbers.py write       # rewrite the README's marked blocks from the records
+    python experiments/readme_numbers.py check       # exit 1 when the README disagrees with the records
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+README = ROOT / "README.md"
+REPRODUCE_RECORD = RESULTS / "reproduce.json"
+
+LABELS = {"primary": "primary", "way1": "Way 1", "way2": "Way 2", "way2_with_way1": "Way 2 with Way 1"}
+ORDER = ("cutter support", "x guide rail", "z guide rail", "worm gear", "reducer housing")
+
+
+def _load(name: str) -> dict[str, Any]:
+    return json.loads((RESULTS / name).read_text(encoding="utf-8"))
+
+
+def summarise(results: dict[str, Any]) -> dict[str, Any]:
+    """The numbers of a reproduce ``results.json`` that the README states."""
+    rows = {}
+    for name, r in results["table1"].items():
+        rows[name] = {
+            "grades": r["grades"], "paper": r["paper"], "procedure_mean": r["procedure"]["p"],
+            "procedure_seed": r["procedure"]["seed"], "exact": r["exact"], "cost": r["cost"],
+            "mc": {k: r["monte_carlo"][k] for k in ("p", "ci", "samples", "seed")},
+        }
+    best = results["allocation"]["paper_setting"]
+    mc = best["monte_carlo"]
+    return {
+        "seed": results["seed"], "radius": results["radius"], "target": results["target"],
+        "critical_pose": {"station": results["critical_pose"]["station"], "pose": results["critical_pose"]["pose"]},
+        "rows": rows,
+        "optimum": {"grades": best["grades"], "cost": best["cost"], "probability": best["probability"],
+                    "critical": {"station": best["critical"]["station"], "pose": best["critical"]["pose"]},
+                    "mc": {k: mc[k] for k in ("p", "ci", "samples", "seed")}},
+        "elapsed_s": results["elapsed_s"],
+    }
+
+
+def record() -> Path:
+    """Run ``allocator reproduce`` into a temporary folder and save its summary."""
+    from allocator.report.reproduce import reproduce
+
+    with tempfile.TemporaryDirectory() as tmp:
+        results = reproduce(tmp, log=lambda m: None)
+    REPRODUCE_RECORD.write_text(json.dumps(summarise(results), indent=2) + "\n", encoding="utf-8")
+    return REPRODUCE_RECORD
+
+
+def _g(grades: dict[str, int]) -> str:
+    return ", ".join(str(grades[c]) for c in ORDER)
+
+
+def _ci(mc: dict[str, Any]) -> str:
+    return f"{mc['p']:.4f} [{mc['ci'][0]:.4f}, {mc['ci'][1]:.4f}]"
+
+
+def _sci(x: float, digits: int = 2) -> str:
+    mant, exp = f"{x:.{digits - 1}e}".split("e")
+    return f"{mant}·10{''.join('⁰¹²³⁴⁵⁶⁷⁸⁹'[int(d)] if d.isdigit() else '⁻' for d in str(int(exp)))}"
+
+
+def block_table1() -> str:
+    rec = json.loads(REPRODUCE_RECORD.read_text(encoding="utf-8"))
+    rows, best = rec["rows"], rec["optimum"]
+    crit = rec["critical_pose"]
+    pose = ", ".join(f"{k} = {v:.4g}" for k, v in crit["pose"].items())
+    n = next(iter(rows.values()))["mc"]["samples"]
+    lines = [
+        f"P(e_v ≤ {rec['radius']:g} mm) at the statistically critical pose of the primary scheme (station "
+        f"{crit['station']}, {pose}). Seeds: the paper's procedure uses seed {rec['seed']} + row index, the "
+        f"{n:,d}-sample Monte Carlo seed {rec['seed']} + 100 + row index; the optimum's Monte Carlo runs at its own "
+        f"critical pose with seed {best['mc']['seed']}.",
+        "",
+        "| scheme | grades (cutter support, x rail, z rail, worm gear, reducer housing) | paper | paper's procedure, "
+        f"827 × 9 (mean) | exact, first order | {_sci(n, 1)}-sample MC [95 % CI] | cost |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        paper = "—" if r["paper"] is None else (f"≈ {r['paper']:.2f}" if name == "primary" else f"{r['paper']:.4f}")
+        exact = f"{r['exact']:.4f}" + (" (calibrated)" if name == "primary" else "")
+        lines.append(f"| {LABELS.get(name, name)} | {_g(r['grades'])} | {paper} | {r['procedure_mean']:.4f} | {exact} | "
+                     f"{_ci(r['mc'])} | {r['cost']:.0f} |")
+    lines.append(f"| **least cost** | **{_g(best['grades'])}** | — | — | **{best['probability']:.4f}** | "
+                 f"{_ci(best['mc'])} | **{best['cost']:.0f}** |")
+    way2 = rows["way2"]
+    saving = 100.0 * (1.0 - best["cost"] / way2["cost"])
+    below = "below even the failing primary scheme" if best["cost"] < rows["primary"]["cost"] else "above the primary scheme"
+    lines += [
+        "",
+        f"Way 1 {'meets' if rows['way1']['exact'] >= rec['target'] else 'fails'} and Way 2 "
+        f"{'meets' if way2['exact'] >= rec['target'] else 'fails'} the paper's requirement P ≥ {rec['target']:g}, as in "
+        f"the paper. The optimum meets it at {saving:.0f} % less than Way 2 and {below}, under the model file's "
+        "stated cost assumption (a reciprocal cost–tolerance model in relative units: the paper gives no costs).",
+    ]
+    return "\n".join(lines)
+
+
+def block_performance_mc() -> str:
+    b = _load("benchmark.json")
+    mc = b["monte_carlo"]
+    load = ", ".join(f"{x:g}" for x in b["load_before"])
+    names = {"i": "naive Python loop, one `ErrorModel.error` call per sample",
+             "ii": "numpy (N, 4, 4) homogeneous-matrix stacks", "iii": "CasADi VM, `Function.map` on chunks",
+             "iv": "compiled kernel, end to end (draws in C)", "v": "compiled kernel alone, pre-drawn δ"}
+    lines = [
+        f"Recorded by `python experiments/benchmark.py` ({b['machine']['cores']}-core {b['machine']['cpu']}, Python "
+        f"{b['machine']['python']}, numpy {b['machine']['numpy']}, CasADi {b['machine']['casadi']}; load average "
+        f"before the run {load}). Monte Carlo on the exact nonlinear chain, station {mc['station']} of the shoe-last "
+        f"machine ({mc['parameters']} parameters) at its critical pose, {mc['threads']} threads:",
+        "",
+        "| path | samples/s | × naive loop |",
+        "|---|---|---|",
+    ]
+    for p in mc["paths"]:
+        lines.append(f"| {names.get(p['path'], p['label'])} | {_sci(p['samples_per_s'])} | {p['ratio_vs_i']:.0f} |")
+    ex = b["exact_vs_mc"]
+    row = ex["rows"][0]
+    lines += [
+        "",
+        f"Exact probability: `ball_probability` {ex['exact_single_s'] * 1e6:.0f} µs for one Σ "
+        f"({ex['exact_single_with_jacobian_s'] * 1e6:.0f} µs including the Jacobian and Σ), "
+        f"{ex['exact_batch_per_item_s'] * 1e6:.1f} µs per item in batches of {ex['batch']:,d}. A Monte Carlo "
+        f"estimate of the same P to a 95 % half-width of {row['half_width']:g} needs {_sci(row['mc_samples'], 1)} "
+        f"samples ({row['mc_seconds'] * 1e3:.0f} ms compiled): the exact value is ~{row['ratio_vs_exact_single']:.0f} "
+        "times faster.",
+    ]
+    return "\n".join(lines)
+
+
+BLOCKS: dict[str, Callable[[], str]] = {
+    "table1": block_table1,
+    "performance-mc": block_performance_mc,
+}
+
+
+def _pattern(name: str) -> re.Pattern[str]:
+    return re.compile(rf"(<!-- numbers:{re.escape(name)} -->\n)(.*?)(<!-- /numbers:{re.escape(name)} -->)", re.S)
+
+
+def render(text: str) -> str:
+    """``text`` with every marked block rendered anew; a missing marker is an error."""
+    for name, make in BLOCKS.items():
+        pat = _pattern(name)
+        if not pat.search(text):
+            raise SystemExit(f"README.md: no block <!-- numbers:{name} --> … <!-- /numbers:{name} -->")
+        body = make().rstrip("\n") + "\n"
+        text = pat.sub(lambda m: m.group(1) + body + m.group(3), text)
+    return text
+
+
+def main(argv: list[str]) -> int:
+    cmd = argv[0] if argv else "check"
+    if cmd == "record":
+        print(f"wrote {record()}")
+        return 0
+    text = README.read_text(encoding="utf-8")
+    new = render(text)
+    if cmd == "write":
+        README.write_text(new, encoding="utf-8")
+        print("README.md blocks rewritten" if new != text else "README.md already up to date")
+        return 0
+    if cmd == "check":
+        if new != text:
+            print("README.md disagrees with the records: run python experiments/readme_numbers.py write")
+            return 1
+        print("README.md agrees with the records")
+        return 0
+    print(f"unknown command {cmd!r}; allowed: record, write, check", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,73 @@
+"""The README's numbers agree with the committed records, and the records with the code."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+import allocator
+from allocator import synthesis
+from allocator.allocation import design
+from allocator.report import paper
+from allocator.synthesis import montecarlo
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("readme_numbers", ROOT / "experiments" / "readme_numbers.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_blocks_are_rendered_from_the_records() -> None:
+    script = _script()
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert script.render(text) == text, "run: python experiments/readme_numbers.py write"
+
+
+@pytest.fixture(scope="module")
+def record() -> dict:
+    import json
+
+    return json.loads((ROOT / "experiments" / "results" / "reproduce.json").read_text(encoding="utf-8"))
+
+
+def test_the_reproduce_record_is_what_the_code_computes(shoe_last, record) -> None:
+    radius, seed = record["radius"], record["seed"]
+    crit = synthesis.critical_pose(shoe_last, "primary", radius=radius)
+    assert crit.station == record["critical_pose"]["station"]
+    for k, v in record["critical_pose"]["pose"].items():
+        assert crit.pose[k] == pytest.approx(v, abs=1e-6)
+    for i, (name, row) in enumerate(record["rows"].items()):
+        assert row["grades"] == dict(shoe_last.schemes[name])
+        assert row["paper"] == paper.TABLE1_MEAN.get(name)
+        assert row["cost"] == pytest.approx(design.scheme_cost(shoe_last, shoe_last.schemes[name]), rel=1e-12)
+        exact = synthesis.probability(shoe_last, name, station=crit.station, pose=crit.pose, radius=radius)
+        assert row["exact"] == pytest.approx(exact, abs=1e-9)
+        proc = montecarlo.simulate(shoe_last, name, station=crit.station, pose=crit.pose, radius=radius,
+                                   seed=row["procedure_seed"], method="paper")
+        assert row["procedure_seed"] == seed + i and row["procedure_mean"] == pytest.approx(proc.p, abs=1e-12)
+        mc = row["mc"]
+        big = montecarlo.simulate(shoe_last, name, station=crit.station, pose=crit.pose, radius=radius,
+                                  seed=mc["seed"], samples=mc["samples"])
+        assert mc["seed"] == seed + 100 + i and mc["p"] == big.p  # same seed, same count
+
+
+def test_the_recorded_optimum_is_the_least_cost(shoe_last, record) -> None:
+    best = record["optimum"]
+    got = design.allocate(shoe_last, target=record["target"], radius=record["radius"], mc_samples=0,
+                          with_relaxation=False)
+    assert got.optimal and got.cost == pytest.approx(best["cost"], rel=1e-12)
+    # Ties at the least cost are allowed; the recorded grades must be one of the optima.
+    assert design.scheme_cost(shoe_last, best["grades"]) == pytest.approx(got.cost, rel=1e-12)
+    own = synthesis.critical_pose(shoe_last, best["grades"], radius=record["radius"])
+    assert own.probability == pytest.approx(best["probability"], abs=1e-9)
+    assert own.probability >= record["target"]
+    mc = montecarlo.simulate(shoe_last, best["grades"], station=best["critical"]["station"],
+                             pose=best["critical"]["pose"], radius=record["radius"], seed=best["mc"]["seed"],
+                             samples=best["mc"]["samples"])
+    assert mc.p == best["mc"]["p"]
