@@ -25,9 +25,11 @@ from scipy.optimize import minimize
 from allocator.errors import AllocatorError
 from allocator.kinematics.errormodel import error_model
 from allocator.model.machine import Machine, Station
-from allocator.model.tolerances import resolve_grades, scales, variances
+from allocator.model.tolerances import resolve_grades, scales
 from allocator.prob import ball_probability, wilson_interval
-from allocator.synthesis.exact import DEFAULT_RADIUS, CriticalPose, Grades, _check_radius, _grid, probabilities_on_poses
+from allocator.synthesis.exact import (
+    DEFAULT_RADIUS, CriticalPose, Grades, _check_radius, _grid, _variance_vector, probabilities_on_poses,
+)
 
 
 
@@ -37,11 +39,6 @@ def check_angle_limit(angle_limit: float) -> float:
             or not math.isfinite(float(angle_limit)) or angle_limit <= 0:
         raise AllocatorError(f"angle_limit: found {angle_limit!r}; allowed: a positive angle in rad")
     return float(angle_limit)
-
-
-def _variance_vector(machine: Machine, grades: Grades, parameters: Sequence[str], distribution: str) -> np.ndarray:
-    var = variances(machine, grades, distribution)
-    return np.array([var[p] for p in parameters])
 
 
 def tilt_covariance(
