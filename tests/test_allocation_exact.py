@@ -125,7 +125,7 @@ def test_fallback_to_scipy_when_highs_fails(monkeypatch: pytest.MonkeyPatch) -> 
     problem = random_problem(3, monotone_costs=True, infeasible_fraction=0.0)
     reference = brute_force(problem)
     monkeypatch.setattr(highs, "solve", lambda prob, time_limit: Status.ERROR)
-    result = solve(problem)
+    result = solve(problem, method="cvxpy")
     assert result.solver == "SCIPY"
     assert result.cost == pytest.approx(reference.cost, abs=1e-9)
 
@@ -133,7 +133,7 @@ def test_fallback_to_scipy_when_highs_fails(monkeypatch: pytest.MonkeyPatch) -> 
 def test_fallback_when_highs_is_not_installed(monkeypatch: pytest.MonkeyPatch) -> None:
     problem = random_problem(4, monotone_costs=True, infeasible_fraction=0.0)
     monkeypatch.setattr(highs, "available", lambda: False)
-    result = solve(problem)
+    result = solve(problem, method="cvxpy")
     assert result.solver == "SCIPY"
     assert result.cost == pytest.approx(brute_force(problem).cost, abs=1e-9)
 
@@ -145,16 +145,20 @@ def test_every_solver_failing_is_a_solver_error_naming_them(monkeypatch: pytest.
     monkeypatch.setattr(highs, "solve", lambda prob, time_limit: Status.ERROR)
     monkeypatch.setattr(scipy_milp, "solve", lambda prob, time_limit: Status.ERROR)
     with pytest.raises(SolverError, match=r"HIGHS: error at master solve 1; SCIPY: error at master solve 1"):
-        solve(problem)
+        solve(problem, method="cvxpy")
 
 
 def test_time_limit_is_a_solver_error(monkeypatch: pytest.MonkeyPatch) -> None:
     problem = random_problem(6, infeasible_fraction=0.0)
     monkeypatch.setattr(highs, "solve", lambda prob, time_limit: Status.TIME_LIMIT)
+    # The cvxpy reference route stops with an error at its time limit (the persistent
+    # route returns its incumbent instead: tests/test_allocation_search.py).
     with pytest.raises(SolverError, match="time limit of 60 s"):
-        solve(problem)
+        solve(problem, method="cvxpy")
     with pytest.raises(SolverError, match="time_limit"):
         solve(problem, time_limit=-1.0)
+    with pytest.raises(SolverError, match="time_limit"):
+        solve(problem, time_limit=-1.0, method="cvxpy")
 
 
 def test_cuts_never_remove_a_feasible_assignment() -> None:

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.allocation import AllocationProblem, AllocationResult, relax, solve
+from allocator.allocation.search import SearchPool
 from allocator.errors import AllocatorError
 from allocator.model.machine import Component, Machine
 from allocator.model.tolerances import component_bands
@@ -170,6 +171,7 @@ def allocate(
     seed: int = 0,
     with_relaxation: bool = True,
     max_rounds: int = 20,
+    progress: Callable[[dict], None] | None = None,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -189,6 +191,8 @@ def allocate(
         Scheme whose critical pose seeds the pose set; default: the model's first scheme.
     mc_samples
         Monte Carlo check of the result on the nonlinear model; 0 skips it.
+    progress
+        Called with the search state after every master solve (plus ``"pose_round"``).
 
     Notes
     -----
@@ -215,10 +219,13 @@ def allocate(
 
     rounds = 0
     exact_time = 0.0
+    # Cuts carry over between pose rounds: the constraint set only grows.
+    pool = SearchPool()
     while True:
         rounds += 1
         problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades)
-        result = solve(problem, solver=solver, time_limit=time_limit)
+        step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
+        result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
         exact_time += result.solve_time_s
         crit = synthesis.critical_pose(machine, result.grades, radius=radius, stations=chosen)
         if poses is not None or crit.probability >= target - 1e-12 or rounds >= max_rounds:

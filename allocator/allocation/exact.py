@@ -353,6 +353,9 @@ def solve(
     solver: str = "HIGHS",
     time_limit: float = 60.0,
     strengthen: bool = True,
+    method: str = "auto",
+    pool: object | None = None,
+    progress: object | None = None,
 ) -> AllocationResult:
     """Least-cost grade assignment meeting ``min_i P_i ≥ target``, proven optimal.
 
@@ -361,18 +364,31 @@ def solve(
     problem
         The allocation problem.
     solver
-        MILP solver for the master: ``"HIGHS"`` (default) or ``"SCIPY"``. When it fails
-        or is not installed, the other one is used and ``result.solver`` says so.
+        MILP solver for the master: ``"HIGHS"`` (default) or ``"SCIPY"``. With the cvxpy
+        route, when it fails or is not installed, the other one is used and
+        ``result.solver`` says so.
     time_limit
         Wall-clock limit for the whole solve (s).
     strengthen
         Tighten each failing candidate to minimal failing points before cutting it
-        (fewer master solves); without it the candidate itself is cut.
+        (fewer master solves); without it the candidate itself is cut (cvxpy route).
+    method
+        ``"auto"`` (default): the persistent HiGHS master with hull cuts
+        (:mod:`allocator.allocation.search`) when ``solver="HIGHS"`` and highspy is
+        installed, else the cvxpy route. ``"highspy"`` forces the former, ``"cvxpy"`` the
+        solver-independent reference route (master rebuilt through cvxpy each iteration).
+    pool
+        A :class:`~allocator.allocation.search.SearchPool` of cuts from earlier solves
+        (highspy route only).
+    progress
+        Called with the search state after every master solve (highspy route only).
 
     Returns
     -------
     AllocationResult
-        With ``optimal=True``.
+        ``optimal=True`` when proven. The highspy route returns the best assignment found
+        at the time limit with ``optimal=False``, ``status="time_limit"``, a certified
+        ``lower_bound`` and the ``gap``; the cvxpy route raises there.
 
     Raises
     ------
@@ -380,6 +396,22 @@ def solve(
         When even the tightest grades miss the target; the message names the best
         probability, the constraint where it is reached and the components that bind.
     SolverError
-        When the master solver fails or the time limit is reached.
+        When the master solver fails, the method is unknown, or (cvxpy route) the time
+        limit is reached.
     """
-    return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen, pool=None)
+    from allocator.allocation import search
+
+    if method not in ("auto", "highspy", "cvxpy"):
+        raise SolverError(f"method = {method!r}; allowed: 'auto', 'highspy', 'cvxpy'")
+    use_highspy = method == "highspy" or (
+        method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
+    if not use_highspy:
+        return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
+                      pool=pool if isinstance(pool, CutPool) else None)
+    if not (isinstance(time_limit, (int, float)) and time_limit > 0):
+        raise SolverError(f"time_limit = {time_limit!r} s; allowed: a number of seconds > 0")
+    probs_t = problem.probabilities(problem.tightest())
+    if problem.combine(probs_t).min() < problem.target:
+        raise infeasibility_error(problem, probs_t)
+    return search.search(problem, time_limit=time_limit,
+                         pool=pool if isinstance(pool, search.SearchPool) else None, progress=progress)

@@ -10,11 +10,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from allocator.allocation.exact import CutPool, _solve
+from allocator.allocation import search
+from allocator.allocation.exact import CutPool, solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.errors import AllocatorError, InfeasibleError
@@ -123,6 +124,7 @@ def pareto_front(
     *,
     solver: str = "HIGHS",
     time_limit: float = 60.0,
+    progress: Callable[[dict], None] | None = None,
 ) -> list[ParetoPoint]:
     """Least cost against the probability target, one exact optimum per target.
 
@@ -138,6 +140,8 @@ def pareto_front(
         Probability targets in (0, 1).
     solver, time_limit
         As for ``solve`` (``time_limit`` per target).
+    progress
+        Called with the search state after every master solve, plus ``"target"``.
 
     Returns
     -------
@@ -147,7 +151,9 @@ def pareto_front(
     """
     ts = sorted({_check_target(t) for t in targets})
     p_max = float(problem.min_probability(problem.tightest()))
-    pool = CutPool()
+    # One cut pool for the whole front: the persistent-HiGHS route's when it runs.
+    persistent = str(solver).upper() == "HIGHS" and search.available()
+    pool: object = search.SearchPool() if persistent else CutPool()
     out: list[ParetoPoint] = []
     last: AllocationResult | None = None
     for t in ts:
@@ -158,8 +164,8 @@ def pareto_front(
             res = AllocationResult(**{**last.__dict__, "target": t, "iterations": 0, "cuts": {},
                                       "solve_time_s": 0.0})
         else:
-            res = _solve(problem.with_target(t), solver=solver, time_limit=time_limit,
-                         strengthen=True, pool=pool)
+            step = None if progress is None else (lambda state, t=t: progress({**state, "target": t}))
+            res = solve(problem.with_target(t), solver=solver, time_limit=time_limit, pool=pool, progress=step)
         out.append(ParetoPoint(t, True, res))
         last = res
     return out
@@ -210,15 +216,16 @@ def best_probability_within_budget(
         raise AllocatorError(f"budget {budget!r}; allowed: a finite cost")
     budget = float(budget)
     fits_tol = 1e-12 * max(1.0, abs(budget))
-    pool = CutPool()
+    persistent = str(solver).upper() == "HIGHS" and search.available()
+    pool: object = search.SearchPool() if persistent else CutPool()
     solves = 0
 
     def solve_at(t: float) -> AllocationResult | None:
         nonlocal solves
         solves += 1
         try:
-            return _solve(problem.with_target(min(max(t, 1e-300), _TOP)), solver=solver,
-                          time_limit=time_limit, strengthen=True, pool=pool)
+            return solve(problem.with_target(min(max(t, 1e-300), _TOP)), solver=solver,
+                         time_limit=time_limit, pool=pool)
         except InfeasibleError:
             return None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +39,12 @@ class AllocationResult:
         The probability target that was met.
     radius
         The error radius (mm) the probabilities refer to.
+    lower_bound
+        Certified lower bound on the least cost (equal to ``cost`` when optimal).
+    gap
+        ``(cost − lower_bound) / |cost|``: 0 when proven optimal.
+    nodes
+        Branch-and-bound nodes of the MILP master solves, summed (0 when not counted).
     """
 
     grades: dict[str, int]
@@ -52,6 +59,16 @@ class AllocationResult:
     status: str = "optimal"
     target: float = float("nan")
     radius: float = float("nan")
+    lower_bound: float = float("nan")
+    gap: float = float("nan")
+    nodes: int = 0
+
+    def __post_init__(self) -> None:
+        # A proven optimum is its own lower bound; older routes only set ``optimal``.
+        if self.optimal and math.isnan(self.lower_bound):
+            self.lower_bound = float(self.cost)
+        if self.optimal and math.isnan(self.gap):
+            self.gap = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dictionary (plain ints, floats and strings)."""
@@ -68,4 +85,13 @@ class AllocationResult:
             "status": self.status,
             "target": float(self.target),
             "radius_mm": float(self.radius),
+            "lower_bound": _finite_or_none(self.lower_bound),
+            "gap": _finite_or_none(self.gap),
+            "search": {"master_solves": int(self.iterations), "nodes": int(self.nodes),
+                       "cuts": int(sum(self.cuts.values()))},
         }
+
+
+def _finite_or_none(x: float) -> float | None:
+    # JSON has no NaN or infinity.
+    return float(x) if math.isfinite(x) else None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust", action="store_true", help="constrain every station")
     p.add_argument("--reference", metavar="SCHEME", help="scheme whose critical pose seeds the pose set (default: the first)")
     p.add_argument("--solver", choices=("HIGHS", "SCIPY"), default="HIGHS", help="MILP solver (default HIGHS; SCIPY is the fallback)")
-    p.add_argument("--time-limit", type=float, default=60.0, help="seconds per MILP solve (default 60)")
+    p.add_argument("--time-limit", type=float, default=60.0, help="seconds per exact search (default 60); at the limit the best grades found are reported with a lower bound and the gap")
     add_output(p)
 
 
@@ -56,6 +57,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_pareto)
 
 
+class _Progress:
+    """One stderr line per second once a search has run for two seconds (stdout stays JSON)."""
+
+    def __init__(self, what: str) -> None:
+        self.what, self.last = what, 0.0
+
+    def __call__(self, state: dict) -> None:
+        t = state["elapsed_s"]
+        if t < 2.0 or t - self.last < 1.0:
+            return
+        self.last = t
+        lb, ub = state["lower_bound"], state["upper_bound"]
+        where = "".join(f", {k} {state[k]:g}" for k in ("target", "pose_round") if k in state)
+        gap = (ub - lb) / abs(ub) if ub else 0.0
+        sys.stderr.write(f"{self.what}{where}: {t:.1f} s, {state['master_solves']} master solves, "
+                         f"{sum(state['cuts'].values())} cuts, best {ub:.6g}, lower bound {lb:.6g} (gap {100 * gap:.2f} %)\n")
+        sys.stderr.flush()
+
+
 def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
     return [parse_pose(p) for p in args.pose] if args.pose else None
 
@@ -78,11 +98,13 @@ def run_allocate(args: argparse.Namespace) -> int:
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=args.station, poses=_poses(args),
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
-        mc_samples=args.samples, seed=args.seed,
+        mc_samples=args.samples, seed=args.seed, progress=_Progress("allocate"),
     )
     res.comparisons = compare_schemes(machine, res, args.radius)
     data = res.to_dict()
     a = res.allocation
+    data.update({"lower_bound": data["allocation"]["lower_bound"], "gap": data["allocation"]["gap"],
+                 "search": data["allocation"]["search"]})
     rel = res.relaxation or {}
     lines = [
         f"least-cost grades for P(e_v <= {args.radius:g} mm) >= {args.target:g}"
@@ -90,7 +112,7 @@ def run_allocate(args: argparse.Namespace) -> int:
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
         + ", ".join(f"{k}={v:.4g}" for k, v in res.critical.pose.items()),
-        f"  optimal: {res.optimal} ({a.status}; {a.iterations} MILP solves, cuts {a.cuts}, {len(res.constraints)} poses, "
+        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.iterations} MILP solves, {a.nodes} nodes, cuts {a.cuts}, {len(res.constraints)} poses, "
         f"{res.exact_time_s:.2f} s exact search over {res.pose_rounds} pose round(s), {res.solve_time_s:.2f} s in all)",
     ]
     if res.monte_carlo:
@@ -139,7 +161,8 @@ def run_pareto(args: argparse.Namespace) -> int:
     else:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
     problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius)
-    front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit)
+    front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit,
+                         progress=_Progress("pareto"))
     schemes = {}
     for name, grades in machine.schemes.items():
         probs = [synthesis.probability(machine, name, station=s, pose=p, radius=args.radius) for s, p in constraints]

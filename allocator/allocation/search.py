@@ -1,0 +1,399 @@
+"""Exact least-cost allocation on a persistent HiGHS master with hull and no-good cuts.
+
+The master is one HiGHS model kept for the whole search (``highspy``): one-hot binaries
+per component and grade, and cut rows added as they are found, never rebuilt. Two cut
+families, both valid for every assignment that meets the target:
+
+- *hull cuts* ``tr(W Σ_i) ≤ h(w)`` (:mod:`allocator.allocation.hull`), the linear
+  outer description of the set of covariances whose ball probability reaches the
+  target. The trace cut ``W = I`` is held for every constraint from the start; a failing
+  candidate adds the cut of the weight that it violates most, in its own eigenbasis.
+- *monotone no-goods* at minimal failing points (some component must be tighter), as
+  in the reference route :mod:`allocator.allocation.exact`.
+
+Each master solve is a lower bound on the least cost (the master is a relaxation), and
+each failing candidate is repaired into a passing assignment (tighten greedily, then
+loosen greedily), which is an upper bound. The search stops when the master's candidate
+passes (it is then optimal) or the lower bound reaches the incumbent's cost; at the time
+limit it returns the incumbent with its certified lower bound and gap.
+
+Cuts live in a :class:`SearchPool` keyed by constraint name, so that they carry over
+between targets (Pareto front: hull weights hold at every target, a no-good from a point
+whose value is ``p`` at every target above ``p``) and between pose rounds (a no-good
+stays valid when constraints are added).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from allocator.allocation.hull import weight_bounds
+from allocator.allocation.problem import AllocationProblem
+from allocator.allocation.result import AllocationResult
+from allocator.errors import SolverError
+
+__all__ = ["SearchPool", "search", "available"]
+
+# Rows are scaled to a right-hand side of 1; this relative slack keeps rounding in the
+# block sums from cutting off an assignment that sits on a bound.
+_SLACK = 1e-9
+# The incumbent is proven optimal when the master's bound comes within this (relative).
+_CLOSE = 1e-12
+# Failing points tightened per failing candidate, each along another component order.
+_ORDERS = 8
+
+Progress = Callable[[dict], None]
+
+
+def available() -> bool:
+    """Whether highspy imports."""
+    try:
+        import highspy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _new_highs():
+    import highspy
+
+    # HiGHS prints its banner on fd 1 when the first Highs object of a process is made;
+    # the adapter routine sends that one to the null device (stdout stays JSON).
+    from allocator.allocation.solvers.highs import _installed
+
+    _installed()
+    h = highspy.Highs()
+    h.setOptionValue("output_flag", False)
+    for key, value in (("mip_rel_gap", 0.0), ("mip_abs_gap", 0.0), ("threads", 1),
+                       ("mip_heuristic_run_feasibility_jump", False), ("mip_allow_restart", False),
+                       ("presolve", "off"), ("mip_heuristic_effort", 0.0)):
+        h.setOptionValue(key, value)
+    return h
+
+
+@dataclass
+class SearchPool:
+    """Cuts that stay valid across solves: other targets, more constraints.
+
+    Attributes
+    ----------
+    hull
+        Per constraint name, the ``(weight, eigenbasis)`` pairs of its hull cuts.
+    no_goods
+        Minimal failing points ``(grade indices, value, constraint names)``: the point's
+        smallest group value over those constraints was ``value``.
+    """
+
+    hull: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    no_goods: list[tuple[np.ndarray, float, frozenset]] = field(default_factory=list)
+    _seen: set = field(default_factory=set, repr=False)
+
+    def add_hull(self, name: str, weight: np.ndarray, basis: np.ndarray) -> bool:
+        held = self.hull.setdefault(name, [])
+        for w, v in held:
+            if np.allclose(w, weight) and np.allclose(np.abs(v.T @ basis), np.eye(3), atol=1e-6):
+                return False
+        held.append((np.asarray(weight, float), np.asarray(basis, float)))
+        return True
+
+    def add_no_good(self, point: np.ndarray, value: float, names: frozenset) -> bool:
+        key = (point.tobytes(), names)
+        if key in self._seen:
+            return False
+        self._seen.add(key)
+        self.no_goods.append((point.copy(), float(value), names))
+        return True
+
+
+class _Master:
+    """The persistent HiGHS master problem."""
+
+    def __init__(self, problem: AllocationProblem) -> None:
+        import highspy
+
+        self.hs = highspy
+        self.problem = problem
+        self.offsets = problem.offsets
+        self.n = int(self.offsets[-1])
+        self.h = _new_highs()
+        inf = highspy.kHighsInf
+        self.inf = inf
+        h = self.h
+        h.addVars(self.n, np.zeros(self.n), np.ones(self.n))
+        h.changeColsCost(self.n, np.arange(self.n, dtype=np.int32), problem.flat_costs.astype(float))
+        h.changeColsIntegrality(self.n, np.arange(self.n, dtype=np.int32),
+                                np.full(self.n, highspy.HighsVarType.kInteger.value, dtype=np.uint8))
+        J = problem.n_components
+        starts = self.offsets[:-1].astype(np.int32)
+        h.addRows(J, np.ones(J), np.ones(J), self.n, starts, np.arange(self.n, dtype=np.int32), np.ones(self.n))
+        self.rows = 0
+        self.nodes = 0
+
+    def add_le(self, coeffs: np.ndarray) -> None:
+        nz = np.flatnonzero(coeffs)
+        self.h.addRow(-self.inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), coeffs[nz].astype(float))
+        self.rows += 1
+
+    def add_no_good(self, point: np.ndarray) -> None:
+        idx = np.concatenate([np.arange(self.offsets[j], self.offsets[j] + int(k)) for j, k in enumerate(point)]
+                             ).astype(np.int32)
+        self.h.addRow(1.0, self.inf, len(idx), idx, np.ones(len(idx)))
+        self.rows += 1
+
+    def solve(self, remaining: float) -> tuple[str, np.ndarray | None, float]:
+        """``(status, candidate, lower bound)``; status ``optimal``, ``time_limit`` or ``error``."""
+        h = self.h
+        h.setOptionValue("time_limit", float(max(remaining, 1e-3)))
+        h.run()
+        status = h.getModelStatus()
+        info = h.getInfo()
+        self.nodes += int(max(info.mip_node_count, 0))
+        ms = self.hs.HighsModelStatus
+        if status == ms.kOptimal:
+            x = np.asarray(h.getSolution().col_value)
+            idx = np.array([int(np.argmax(x[self.offsets[j]:self.offsets[j + 1]]))
+                            for j in range(self.problem.n_components)], dtype=np.int64)
+            return "optimal", idx, float(info.objective_function_value)
+        if status in (ms.kTimeLimit, ms.kIterationLimit, ms.kInterrupt):
+            bound = float(info.mip_dual_bound)
+            return "time_limit", None, bound if math.isfinite(bound) else -math.inf
+        return "error", None, -math.inf
+
+
+def _table_target(target: float) -> float:
+    """The target rounded down to a multiple of 1e-3, so that hull tables are shared.
+
+    The feasible set only shrinks as the target rises, so a bound computed at a lower
+    target holds (a little looser); bisections over targets then reuse a few tables.
+    """
+    if target < 0.01:
+        return target
+    t = math.floor(target * 1000.0) / 1000.0
+    return t if t <= target else t - 1e-3
+
+
+class _HullRows:
+    """Hull-cut rows of one problem at one target."""
+
+    def __init__(self, problem: AllocationProblem) -> None:
+        self.problem = problem
+        self.weights, self.h = weight_bounds(_table_target(problem.target), problem.radius)
+        self.flat = problem.flat_blocks  # (m, N, 3, 3)
+        self.fixed = problem.fixed_blocks
+
+    def row(self, i: int, w: np.ndarray, basis: np.ndarray) -> np.ndarray | None:
+        W = (basis * w[None, :]) @ basis.T
+        k = int(np.argmin(np.abs(self.weights - w).sum(axis=1)))
+        room = float(self.h[k]) - float(np.sum(W * self.fixed[i]))
+        if room <= 0:
+            return None  # unreachable for every assignment; the tightest check reports it
+        return np.einsum("rs,nrs->n", W, self.flat[i]) / room
+
+    def separate(self, i: int, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The weight the covariance violates most, in its eigenbasis, or None."""
+        lam, vecs = np.linalg.eigh(cov)
+        lam, vecs = lam[::-1], vecs[:, ::-1]
+        ratio = (self.weights @ lam) / self.h
+        k = int(np.argmax(ratio))
+        if ratio[k] <= 1.0 + 1e-9:
+            return None
+        return self.weights[k], vecs
+
+
+def _minimal_failing(problem: AllocationProblem, point: np.ndarray, order) -> tuple[np.ndarray, float]:
+    """Tighten component by component (in ``order``) while the point still fails."""
+    from allocator.allocation.exact import _minimal_failing as tighten
+
+    g, p, _ = tighten(problem, point, list(order))
+    return g, p
+
+
+def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
+    """A passing assignment near ``point``: tighten greedily, then loosen greedily."""
+    t = problem.target
+    g = point.copy()
+    costs = problem.costs
+    J = problem.n_components
+    while True:
+        value = float(problem.min_probability(g))
+        if value >= t:
+            break
+        movable = np.flatnonzero(g > 0)
+        cand = np.repeat(g[None, :], len(movable), axis=0)
+        cand[np.arange(len(movable)), movable] -= 1
+        gain = problem.min_probability(cand) - value
+        extra = np.array([costs[j][g[j] - 1] - costs[j][g[j]] for j in movable])
+        # Largest gain per unit of extra cost (any gain at all when a step is free).
+        score = gain / np.maximum(extra, 1e-12)
+        g = cand[int(np.argmax(score))]
+    n_grades = np.array(problem.n_grades)
+    while True:
+        movable = np.flatnonzero(g < n_grades - 1)
+        if not len(movable):
+            break
+        cand = np.repeat(g[None, :], len(movable), axis=0)
+        cand[np.arange(len(movable)), movable] += 1
+        saving = np.array([costs[j][g[j]] - costs[j][g[j] + 1] for j in movable])
+        ok = (problem.min_probability(cand) >= t) & (saving > 0)
+        if not ok.any():
+            break
+        g = cand[int(np.argmax(np.where(ok, saving, -np.inf)))]
+    del J
+    return g
+
+
+def _orders(n_comp: int, rng: np.random.Generator) -> list[np.ndarray]:
+    shifts = np.unique(np.linspace(0, n_comp, num=min(n_comp, _ORDERS), endpoint=False).astype(int))
+    return [np.roll(np.arange(n_comp), -k) for k in shifts]
+
+
+def search(
+    problem: AllocationProblem,
+    *,
+    time_limit: float = 60.0,
+    pool: SearchPool | None = None,
+    progress: Progress | None = None,
+) -> AllocationResult:
+    """Least-cost assignment with ``min`` group value ``≥ target``, or the best found by the time limit.
+
+    The caller has checked that the tightest grades meet the target.
+
+    Parameters
+    ----------
+    problem
+        The allocation problem.
+    time_limit
+        Wall-clock limit (s).
+    pool
+        Cuts from earlier solves of a problem with the same components and grades
+        (other targets, fewer constraints); new cuts are added to it.
+    progress
+        Called after every master solve with the search state (``elapsed_s``,
+        ``lower_bound``, ``upper_bound``, ``master_solves``, ``cuts``).
+
+    Returns
+    -------
+    AllocationResult
+        ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
+        ``lower_bound`` and ``gap``.
+    """
+    start = time.perf_counter()
+    pool = SearchPool() if pool is None else pool
+    names = problem.constraint_names
+    name_set = frozenset(names)
+    index = {nm: i for i, nm in enumerate(names)}
+    master = _Master(problem)
+    hull = _HullRows(problem)
+    counts = {"hull": 0, "no_good": 0}
+
+    # Trace cut at every constraint, then everything the pool holds for these names.
+    eye = np.eye(3)
+    for nm in names:
+        pool.add_hull(nm, np.ones(3), eye)
+    for nm, held in pool.hull.items():
+        if nm in index:
+            for w, basis in held:
+                row = hull.row(index[nm], w, basis)
+                if row is not None:
+                    master.add_le(row)
+                    counts["hull"] += 1
+    for point, value, where in pool.no_goods:
+        if value < problem.target and where <= name_set:
+            master.add_no_good(point)
+            counts["no_good"] += 1
+
+    best = problem.tightest()
+    best_cost = float(problem.cost(best))
+    # Every component at its cheapest grade: the trivial bound, until a master solve.
+    lower = float(sum(float(c.min()) for c in problem.costs))
+    orders = _orders(problem.n_components, np.random.default_rng(0))
+    solves = 0
+    status = "optimal"
+
+    def report() -> None:
+        if progress is not None:
+            progress({"elapsed_s": time.perf_counter() - start, "lower_bound": lower, "upper_bound": best_cost,
+                      "master_solves": solves, "cuts": dict(counts), "nodes": master.nodes})
+
+    while True:
+        remaining = time_limit - (time.perf_counter() - start)
+        if remaining <= 0:
+            status = "time_limit"
+            break
+        solves += 1
+        state, cand, bound = master.solve(remaining)
+        if state == "time_limit":
+            lower = max(lower, bound)
+            status = "time_limit"
+            break
+        if state == "error":
+            raise SolverError(f"HiGHS master failed at solve {solves} (model status "
+                              f"{master.h.modelStatusToString(master.h.getModelStatus())}); try method='cvxpy'")
+        lower = max(lower, bound)
+        probs = problem.probabilities(cand)
+        groups = problem.combine(probs)
+        if groups.min() >= problem.target:
+            best, best_cost = cand, float(problem.cost(cand))
+            lower = best_cost
+            report()
+            break
+        if lower >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
+            report()
+            break
+        fixed = _repair(problem, cand)
+        c_fixed = float(problem.cost(fixed))
+        if c_fixed < best_cost:
+            best, best_cost = fixed, c_fixed
+        if lower >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
+            report()
+            break
+        added = 0
+        for order in orders:
+            point, value = _minimal_failing(problem, cand, order)
+            if pool.add_no_good(point, value, name_set):
+                master.add_no_good(point)
+                counts["no_good"] += 1
+                added += 1
+        covs = problem.covariances(cand)
+        for i in np.flatnonzero(probs < problem.target):
+            cut = hull.separate(int(i), covs[i])
+            if cut is not None and pool.add_hull(names[i], *cut):
+                row = hull.row(int(i), *cut)
+                if row is not None:
+                    master.add_le(row)
+                    counts["hull"] += 1
+                    added += 1
+        if not added:
+            raise SolverError(f"HiGHS master returned an excluded candidate at solve {solves}; try method='cvxpy'")
+        report()
+
+    elapsed = time.perf_counter() - start
+    probs = problem.probabilities(best)
+    optimal = status == "optimal"
+    if optimal:
+        lower = min(lower, best_cost)
+    gap = 0.0 if optimal else (best_cost - lower) / max(abs(best_cost), 1e-12)
+    return AllocationResult(
+        grades=problem.grades_of(best),
+        cost=best_cost,
+        probability=float(problem.combine(probs).min()),
+        probabilities=dict(zip(names, map(float, probs))),
+        optimal=optimal,
+        iterations=solves,
+        cuts=dict(counts),
+        solve_time_s=elapsed,
+        solver="HIGHS-persistent",
+        status=status,
+        target=problem.target,
+        radius=problem.radius,
+        lower_bound=float(lower),
+        gap=float(gap),
+        nodes=int(master.nodes),
+    )
