@@ -123,6 +123,7 @@ class AllocationProblem:
     _fixed_blocks: np.ndarray = field(init=False, repr=False)
     _blocks: tuple[np.ndarray, ...] = field(init=False, repr=False)
     _offsets: np.ndarray = field(init=False, repr=False)
+    _blocks_by_grade: np.ndarray = field(init=False, repr=False)
     _group_index: np.ndarray | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -208,7 +209,9 @@ class AllocationProblem:
         set_(self, "_fixed_blocks", np.einsum("irk,k,isk->irs", jac, fixed, jac))
         blocks = tuple(np.einsum("irk,gk,isk->igrs", jac, v, jac) for v in variances)
         set_(self, "_blocks", blocks)
-        set_(self, "_offsets", np.concatenate([[0], np.cumsum([len(g) for g in grades])]))
+        set_(self, "_offsets", np.concatenate([[0], np.cumsum([len(g) for g in grades])]).astype(np.int64))
+        # (N, m, 3, 3): every flat grade's blocks at every constraint, for batched gathers.
+        set_(self, "_blocks_by_grade", np.ascontiguousarray(np.moveaxis(np.concatenate(blocks, axis=1), 1, 0)))
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -311,10 +314,9 @@ class AllocationProblem:
         """Covariances ``(m, 3, 3)`` of one assignment, or ``(b, m, 3, 3)`` of a batch."""
         idx = np.asarray(indices, dtype=np.int64)
         batch = np.atleast_2d(idx)
-        cov = np.broadcast_to(self._fixed_blocks, (batch.shape[0],) + self._fixed_blocks.shape).copy()
-        for j, blk in enumerate(self._blocks):
-            # blk[:, k] is (m, 3, 3); gather per candidate then move the batch axis first.
-            cov += np.moveaxis(blk[:, batch[:, j]], 1, 0)
+        # One gather over the flat (grade-major) blocks and one sum over components.
+        flat = batch + self._offsets[None, :-1]
+        cov = self._blocks_by_grade[flat].sum(axis=1) + self._fixed_blocks[None]
         return cov[0] if idx.ndim == 1 else cov
 
     def probabilities(self, indices: np.ndarray) -> np.ndarray:

@@ -47,7 +47,7 @@ _SLACK = 1e-9
 # The incumbent is proven optimal when the master's bound comes within this (relative).
 _CLOSE = 1e-12
 # Failing points tightened per failing candidate, each along another component order.
-_ORDERS = 8
+_ORDERS = 16
 
 Progress = Callable[[dict], None]
 
@@ -71,10 +71,20 @@ def _new_highs():
     _installed()
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
-    for key, value in (("mip_rel_gap", 0.0), ("mip_abs_gap", 0.0), ("threads", 1),
-                       ("mip_heuristic_run_feasibility_jump", False), ("mip_allow_restart", False),
-                       ("presolve", "off"), ("mip_heuristic_effort", 0.0)):
-        h.setOptionValue(key, value)
+    # Gap 0: the search is exact only if every master solve is optimal. The rest was
+    # measured on masters of this search (a few hundred binaries, up to a few hundred
+    # no-good rows): there HiGHS spent most of its time in heuristics (sub-MIPs, RINS,
+    # RENS), in a cut pool of thousands of rows and in strong branching, not in nodes;
+    # without them a solve is ~4× faster. Feasibility jump and restarts off as in the
+    # cvxpy adapter (solvers/highs.py), presolve off (the master changes every solve).
+    options = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0, "threads": 1, "presolve": "off",
+               "mip_heuristic_run_feasibility_jump": False, "mip_allow_restart": False,
+               "mip_heuristic_effort": 0.0, "mip_heuristic_run_rins": False, "mip_heuristic_run_rens": False,
+               "mip_heuristic_run_root_reduced_cost": False, "mip_pool_soft_limit": 100,
+               "mip_pscost_minreliable": 0}
+    for key, value in options.items():
+        if h.setOptionValue(key, value) != highspy.HighsStatus.kOk and key.endswith("_gap"):
+            raise SolverError(f"HiGHS refused option {key} = {value}; the exact search needs it")
     return h
 
 

@@ -1,0 +1,227 @@
+"""How the exact allocation scales: components × constraints, the paper case, robust and Pareto.
+
+Every figure comes from one process; where brute force can run (the paper case), the
+exact search is given as a ratio against it in the same run; elsewhere as wall time with
+the certificate (``optimal``, or the lower bound and gap at the time limit). The
+"before" columns run the cvxpy reference route (``method="cvxpy"``: the master rebuilt
+through cvxpy every iteration, one-direction cuts only) on the same instances.
+
+Sections:
+
+* ``scaling``: ``random_problem`` with monotone costs, 6–8 grades per component,
+  components 5 / 10 / 20 / 30 / 40 × constraints 6 / 24: median and max time, master
+  solves, nodes and cuts, how many were proven optimal, the worst gap.
+* ``paper``: the shoe-last allocation problem at the critical pose (``design.allocate``'s
+  final constraint set), warm, against ``brute_force``.
+* ``robust``: the all-station case on the 20-component variant
+  (``experiments/robust_many_components.py``), every pose round.
+* ``pareto``: the 13-target front (0.55 … 0.85) of that 20-component problem, one
+  cut pool for the whole front.
+
+The machine load (``os.getloadavg()``) is recorded before and after each section.
+
+Usage::
+
+    python experiments/bench_allocation_scale.py [--quick] [--sections scaling,paper,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+_HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE.parent))
+sys.path.insert(0, str(_HERE))
+
+import numpy as np  # noqa: E402
+
+from allocator.allocation import brute_force, design, pareto_front  # noqa: E402
+from allocator.allocation.exact import solve  # noqa: E402
+from allocator.allocation.synthetic import random_problem  # noqa: E402
+from allocator.errors import SolverError  # noqa: E402
+from allocator.model import load_model  # noqa: E402
+from allocator.report.io import write_json  # noqa: E402
+
+DEFAULT_OUT = _HERE / "results" / "bench_allocation_scale.json"
+TARGET, RADIUS = 0.667, 0.05
+COMPONENTS = (5, 10, 20, 30, 40)
+CONSTRAINTS = (6, 24)
+
+
+def scaling_instance(seed: int, components: int, constraints: int):
+    """The benchmark's random instance: monotone costs, 6–8 grades, always reachable."""
+    return random_problem(seed, n_parameters=(2 * components, 3 * components), n_components=components,
+                          n_grades=(6, 8), n_constraints=constraints, monotone_costs=True,
+                          infeasible_fraction=0.0)
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def _run(problem, method: str, time_limit: float) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    try:
+        res = solve(problem, method=method, time_limit=time_limit)
+    except SolverError as exc:
+        # The cvxpy route stops with an error at its time limit: no incumbent, no bound.
+        return {"seconds": time.perf_counter() - t0, "optimal": False, "cost": None, "lower_bound": None,
+                "gap": None, "solves": None, "nodes": None, "cuts": None, "error": str(exc)[:120]}
+    return {"seconds": time.perf_counter() - t0, "optimal": res.optimal, "cost": res.cost,
+            "lower_bound": res.lower_bound, "gap": res.gap, "solves": res.iterations, "nodes": res.nodes,
+            "cuts": int(sum(res.cuts.values()))}
+
+
+def _summary(runs: list[dict[str, Any]], time_limit: float) -> dict[str, Any]:
+    secs = [r["seconds"] for r in runs]
+    done = [r for r in runs if r["optimal"]]
+    gaps = [r["gap"] for r in runs if r["gap"] is not None]
+    return {
+        "seeds": len(runs), "proven": len(done), "time_limit_s": time_limit,
+        "median_s": statistics.median(secs), "max_s": max(secs),
+        "median_solves": statistics.median([r["solves"] for r in runs if r["solves"] is not None] or [0]),
+        "median_nodes": statistics.median([r["nodes"] for r in runs if r["nodes"] is not None] or [0]),
+        "median_cuts": statistics.median([r["cuts"] for r in runs if r["cuts"] is not None] or [0]),
+        "worst_gap": max(gaps) if gaps else None,
+        "runs": runs,
+    }
+
+
+def bench_scaling(quick: bool, time_limit: float, before_limit: float) -> dict[str, Any]:
+    """The scaling table, after (persistent HiGHS) and before (cvxpy route, small sizes)."""
+    out: dict[str, Any] = {"after": {}, "before": {}}
+    for n_comp in COMPONENTS:
+        for m in CONSTRAINTS:
+            seeds = 3 if quick else (20 if (n_comp, m) == (20, 6) else 10)
+            key = f"{n_comp}x{m}"
+            runs = [_run(scaling_instance(s, n_comp, m), "highspy", time_limit) for s in range(seeds)]
+            out["after"][key] = _summary(runs, time_limit)
+            row = out["after"][key]
+            print(f"after  {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
+                  f"{row['proven']}/{row['seeds']}  solves {row['median_solves']}  cuts {row['median_cuts']}  "
+                  f"worst gap {row['worst_gap']}", flush=True)
+            if n_comp <= 10:
+                b_seeds = 3 if quick else 5
+                runs = [_run(scaling_instance(s, n_comp, m), "cvxpy", before_limit) for s in range(b_seeds)]
+                out["before"][key] = _summary(runs, before_limit)
+                row = out["before"][key]
+                print(f"before {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
+                      f"{row['proven']}/{row['seeds']}", flush=True)
+    return out
+
+
+def _paper_problem():
+    machine = load_model("shoe_last")
+    res = design.allocate(machine, target=TARGET, radius=RADIUS, mc_samples=0, with_relaxation=False)
+    return design.build_problem(machine, res.constraints, target=TARGET, radius=RADIUS)
+
+
+def bench_paper(repeats: int = 5) -> dict[str, Any]:
+    """The paper case, warm: persistent search, cvxpy route and brute force, same process."""
+    problem = _paper_problem()
+    solve(problem)  # warm-up: imports, the hull table of this target, HiGHS start-up
+
+    def best_of(fn) -> tuple[float, Any]:
+        times, res = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = fn()
+            times.append(time.perf_counter() - t0)
+        return min(times), res
+
+    t_new, r_new = best_of(lambda: solve(problem))
+    t_old, r_old = best_of(lambda: solve(problem, method="cvxpy"))
+    t_bf, r_bf = best_of(lambda: brute_force(problem))
+    return {
+        "components": problem.n_components, "assignments": problem.n_assignments,
+        "constraints": problem.n_constraints, "cost": r_new.cost, "optimal": r_new.optimal,
+        "same_cost_as_brute_force": abs(r_new.cost - r_bf.cost) <= 1e-9 * max(1.0, abs(r_bf.cost)),
+        "seconds": t_new, "solves": r_new.iterations, "cuts": r_new.cuts,
+        "cvxpy_route_seconds": t_old, "cvxpy_route_solves": r_old.iterations,
+        "brute_force_seconds": t_bf,
+        "ratio_brute_over_search": t_bf / t_new, "ratio_cvxpy_over_search": t_old / t_new,
+        "timing": f"best of {repeats}, after one warm-up solve",
+    }
+
+
+def bench_robust() -> dict[str, Any]:
+    """Robust all-station allocation on the 20-component shoe-last variant."""
+    from allocator.kinematics.errormodel import error_model
+    from robust_many_components import many_component_machine, run_robust
+
+    machine = many_component_machine()
+    for st in machine.stations:
+        error_model(machine, st)
+    out = run_robust(machine, mc_samples=0)
+    out.pop("per_station", None)
+    return out
+
+
+def bench_pareto(time_limit: float) -> dict[str, Any]:
+    """The 13-target front of the 20-component robust problem, one cut pool."""
+    from robust_many_components import many_component_machine
+
+    machine = many_component_machine()
+    res = design.allocate(machine, target=TARGET, radius=RADIUS, robust=True, mc_samples=0, with_relaxation=False)
+    problem = design.build_problem(machine, res.constraints, target=TARGET, radius=RADIUS)
+    targets = list(np.linspace(0.55, 0.85, 13))
+    t0 = time.perf_counter()
+    front = pareto_front(problem, targets, time_limit=time_limit)
+    wall = time.perf_counter() - t0
+    return {
+        "components": problem.n_components, "constraints": problem.n_constraints, "targets": len(targets),
+        "seconds": wall, "all_optimal": all(p.result is None or p.result.optimal for p in front),
+        "solves": sum(p.result.iterations for p in front if p.result is not None),
+        "points": [{"target": p.target, "cost": None if p.result is None else p.result.cost,
+                    "solves": None if p.result is None else p.result.iterations,
+                    "seconds": None if p.result is None else p.result.solve_time_s} for p in front],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="3 seeds per cell")
+    parser.add_argument("--sections", default="paper,robust,pareto,scaling")
+    parser.add_argument("--time-limit", type=float, default=10.0, help="per instance, after (s)")
+    parser.add_argument("--before-limit", type=float, default=20.0, help="per instance, cvxpy route (s)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    record: dict[str, Any] = {}
+    if args.out.exists():
+        # Sections not rerun keep their last record.
+        record = json.loads(args.out.read_text())
+    record["machine"] = {"python": platform.python_version(), "numpy": np.__version__,
+                         "cpus": os.cpu_count(), "platform": platform.platform()}
+    for name in args.sections.split(","):
+        load_before = _load()
+        t0 = time.perf_counter()
+        if name == "scaling":
+            data = bench_scaling(args.quick, args.time_limit, args.before_limit)
+        elif name == "paper":
+            data = bench_paper()
+        elif name == "robust":
+            data = bench_robust()
+        elif name == "pareto":
+            data = bench_pareto(args.time_limit)
+        else:
+            parser.error(f"unknown section {name!r}")
+        data["load_before"], data["load_after"] = load_before, _load()
+        data["section_wall_s"] = time.perf_counter() - t0
+        record[name] = data
+        if name != "scaling":
+            print(name, json.dumps({k: v for k, v in data.items() if k not in ("points", "rounds", "grades")},
+                                   default=str), flush=True)
+        write_json(args.out, record)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
