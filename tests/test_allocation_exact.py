@@ -37,9 +37,10 @@ def _solve_or_none(problem: AllocationProblem, **kw):
 
 def test_exact_equals_brute_force_on_random_instances() -> None:
     n_infeasible = n_cut = 0
+    # The cvxpy reference route (the persistent route: tests/test_allocation_search.py).
     for k, problem in enumerate(_instances(N_RANDOM)):
         oracle = brute_force(problem)
-        result = _solve_or_none(problem)
+        result = _solve_or_none(problem, method="cvxpy")
         assert (oracle is None) == (result is None), f"instance {k}: feasibility disagrees"
         if oracle is None:
             n_infeasible += 1
@@ -60,7 +61,7 @@ def test_exact_equals_brute_force_on_random_instances() -> None:
 def test_unstrengthened_cuts_reach_the_same_optimum() -> None:
     for k, problem in enumerate(_instances(30, seed0=500)):
         oracle = brute_force(problem)
-        result = _solve_or_none(problem, strengthen=False)
+        result = _solve_or_none(problem, strengthen=False, method="cvxpy")
         assert (oracle is None) == (result is None)
         if oracle is not None:
             assert result.cost == pytest.approx(oracle.cost, abs=1e-9), f"instance {k}"

@@ -347,6 +347,11 @@ def _solve(
                 counts["eigen"] += 1
 
 
+# Probability evaluations (assignments × constraints) below which ``method="auto"``
+# enumerates: ~2 µs each in batches, i.e. ~20 ms, about one master solve.
+_ENUMERATE_BELOW = 10_000
+
+
 def solve(
     problem: AllocationProblem,
     *,
@@ -373,7 +378,8 @@ def solve(
         Tighten each failing candidate to minimal failing points before cutting it
         (fewer master solves); without it the candidate itself is cut (cvxpy route).
     method
-        ``"auto"`` (default): the persistent HiGHS master with hull cuts
+        ``"auto"`` (default): batched enumeration for problems of at most 10⁴
+        probability evaluations, else the persistent HiGHS master with hull cuts
         (:mod:`allocator.allocation.search`) when ``solver="HIGHS"`` and highspy is
         installed, else the cvxpy route. ``"highspy"`` forces the former, ``"cvxpy"`` the
         solver-independent reference route (master rebuilt through cvxpy each iteration).
@@ -413,5 +419,12 @@ def solve(
     probs_t = problem.probabilities(problem.tightest())
     if problem.combine(probs_t).min() < problem.target:
         raise infeasibility_error(problem, probs_t)
+    if method == "auto" and problem.n_assignments * problem.n_constraints <= _ENUMERATE_BELOW:
+        # Enumeration in batches is itself a proof and beats any master at this size.
+        from allocator.allocation.bruteforce import brute_force
+
+        found = brute_force(problem)
+        if found is not None:
+            return found
     return search.search(problem, time_limit=time_limit,
                          pool=pool if isinstance(pool, search.SearchPool) else None, progress=progress)

@@ -34,8 +34,13 @@ from allocator.prob import necessary_variance_bound, quadratic_form_cdf, suffici
 
 __all__ = ["WEIGHTS", "weight_bounds"]
 
-WEIGHTS = np.array([(1.0, a, b) for a in np.linspace(0.0, 1.0, 5) for b in np.linspace(0.0, 1.0, 5) if b <= a + 1e-12])
-"""Sorted weight vectors ``(1, a, b)``, ``1 ≥ a ≥ b ≥ 0``, whose bounds are tabulated."""
+WEIGHTS = np.array([(1.0, 0.0, 0.0), (1.0, 0.5, 0.0), (1.0, 1.0, 0.0), (1.0, 0.5, 0.5), (1.0, 1.0, 0.5),
+                    (1.0, 1.0, 1.0)])
+"""Sorted weight vectors ``(1, a, b)``, ``1 ≥ a ≥ b ≥ 0``, whose bounds are tabulated.
+
+Few on purpose: a finer set (15 weights) made each table up to several times slower (one
+table per target), and beyond the trace cut hull cuts are rarely separated on the
+benchmark instances: their candidates fail inside the hull."""
 
 # First split of the simplex, refinement levels and the relative accuracy they aim at:
 # a cell is split while, for some weight, its bound exceeds the best feasible value by more.
@@ -45,7 +50,7 @@ _TOLERANCE = 5e-3
 _BISECTIONS = 16
 # At most this many cells are split per level (those with the largest excess): the
 # time per target stays below ~0.2 s; the bound stays certified, only less tight.
-_MOST_SPLIT = 100
+_MOST_SPLIT = 50
 
 
 def _initial_cells(n: int) -> np.ndarray:
@@ -116,6 +121,9 @@ def _table(target: float) -> np.ndarray:
         cells = np.concatenate([cells[keep & ~coarse], _split(cells[coarse])])
     bound = np.where(live, ub, -np.inf).max(axis=0)
     bound = np.maximum(bound, lb)
+    # The one-direction weight has a closed form (uᵀΣu ≤ c_nec, exact at rank one).
+    one = np.all(w == (1.0, 0.0, 0.0), axis=1)
+    bound[one] = np.minimum(bound[one], necessary_variance_bound(target, 1.0) * (1.0 + 1e-12))
     bound.setflags(write=False)
     return bound
 

@@ -77,7 +77,9 @@ def _new_highs():
     # RENS), in a cut pool of thousands of rows and in strong branching, not in nodes;
     # without them a solve is ~4× faster. Feasibility jump and restarts off as in the
     # cvxpy adapter (solvers/highs.py), presolve off (the master changes every solve).
-    options = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0, "threads": 1, "presolve": "off",
+    # No "threads" option: HiGHS refuses to run (status Not Set) when it differs from
+    # the thread count of its process-wide scheduler, e.g. after a solve through cvxpy.
+    options = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0, "presolve": "off",
                "mip_heuristic_run_feasibility_jump": False, "mip_allow_restart": False,
                "mip_heuristic_effort": 0.0, "mip_heuristic_run_rins": False, "mip_heuristic_run_rens": False,
                "mip_heuristic_run_root_reduced_cost": False, "mip_pool_soft_limit": 100,

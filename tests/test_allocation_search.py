@@ -1,0 +1,247 @@
+"""The persistent-HiGHS exact search against brute force, the cvxpy route and its own certificates."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from allocator.allocation import hull, search
+from allocator.allocation.bruteforce import all_optima, brute_force
+from allocator.allocation.exact import solve
+from allocator.allocation.problem import AllocationProblem
+from allocator.allocation.synthetic import random_problem
+from allocator.errors import InfeasibleError, SolverError
+from allocator.prob import ball_probability, necessary_variance_bound, sufficient_variance_bound
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "experiments" / "results" / "bench_allocation_scale.json"
+
+pytestmark = pytest.mark.skipif(not search.available(), reason="highspy is not installed")
+
+
+def _sized(seed: int) -> AllocationProblem:
+    """Instances from a few to 10⁶ assignments; a fifth ask for an unreachable target."""
+    kind = seed % 10
+    if kind < 6:  # small: 2–4 components, ≤ 625 assignments
+        return random_problem(seed, monotone_costs=bool(seed % 2), infeasible_fraction=0.2)
+    if kind < 9:  # medium: 4–6 components, 3–6 grades (≤ 4.7·10⁴)
+        return random_problem(seed, n_parameters=(6, 12), n_components=(4, 6), n_grades=(3, 6),
+                              n_constraints=(1, 3), monotone_costs=bool(seed % 2), infeasible_fraction=0.2)
+    # large: once 6 components × 10 grades = 10⁶ assignments, else 5 components × 4–7 grades
+    if seed == 9:
+        return random_problem(seed, n_parameters=(8, 12), n_components=6, n_grades=10, n_constraints=1,
+                              monotone_costs=True, infeasible_fraction=0.0)
+    return random_problem(seed, n_parameters=(8, 12), n_components=5, n_grades=(4, 7), n_constraints=(1, 2),
+                          monotone_costs=bool(seed % 4 == 1), infeasible_fraction=0.2)
+
+
+def _solve_or_none(problem: AllocationProblem, **kw):
+    try:
+        return solve(problem, **kw)
+    except InfeasibleError:
+        return None
+
+
+def test_proven_optima_equal_brute_force_on_200_instances() -> None:
+    n_infeasible = n_cut = 0
+    largest = 0
+    for seed in range(200):
+        problem = _sized(seed)
+        oracle = brute_force(problem)
+        result = _solve_or_none(problem, method="highspy")
+        assert (oracle is None) == (result is None), f"seed {seed}: feasibility disagrees"
+        largest = max(largest, problem.n_assignments)
+        if oracle is None:
+            n_infeasible += 1
+            continue
+        assert result.optimal and result.status == "optimal" and result.gap == 0.0
+        assert result.cost == pytest.approx(oracle.cost, abs=1e-9), f"seed {seed}"
+        assert result.lower_bound == pytest.approx(result.cost, abs=1e-9)
+        idx = problem.indices_of(result.grades)
+        assert problem.min_probability(idx) >= problem.target
+        if problem.n_assignments <= 50_000:
+            assert result.grades in all_optima(problem), f"seed {seed}"
+        n_cut += result.cuts["no_good"] > 0
+    assert largest >= 10**6
+    assert n_infeasible >= 15
+    assert n_cut >= 40
+
+
+def test_grouped_instances_equal_brute_force() -> None:
+    checked = 0
+    for seed in range(30):
+        base = random_problem(4000 + seed, n_constraints=(2, 4), monotone_costs=bool(seed % 2))
+        grouped = dataclasses.replace(base, groups=tuple(i // 2 for i in range(base.n_constraints)))
+        ref = brute_force(grouped)
+        got = _solve_or_none(grouped, method="highspy")
+        assert (ref is None) == (got is None)
+        if ref is not None:
+            checked += 1
+            assert got.cost == pytest.approx(ref.cost, abs=1e-9)
+            assert grouped.min_probability(grouped.indices_of(got.grades)) >= grouped.target
+    assert checked >= 15
+
+
+def _hard(seed: int) -> AllocationProblem:
+    # Low targets need the most master solves (the feasible set is far from convex there).
+    return random_problem(seed, n_parameters=(12, 16), n_components=6, n_grades=(5, 6), n_constraints=3,
+                          monotone_costs=True, infeasible_fraction=0.0, target=0.3)
+
+
+def test_time_limited_runs_bracket_the_optimum() -> None:
+    stopped = 0
+    for seed in (2, 3, 4, 5, 7):
+        problem = _hard(seed)
+        oracle = brute_force(problem)
+        res = solve(problem, method="highspy", time_limit=0.02)
+        # The incumbent is always a passing assignment; the bound is below the optimum.
+        assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
+        assert res.lower_bound <= oracle.cost + 1e-9 <= res.cost + 2e-9, f"seed {seed}"
+        if res.optimal:
+            assert res.cost == pytest.approx(oracle.cost, abs=1e-9)
+        else:
+            stopped += 1
+            assert res.status == "time_limit"
+            assert res.gap == pytest.approx((res.cost - res.lower_bound) / abs(res.cost))
+            assert res.gap >= 0.0
+    assert stopped >= 1, "the limit must actually stop some searches"
+
+
+def test_new_search_and_cvxpy_route_agree() -> None:
+    both = 0
+    for seed in range(40):
+        problem = random_problem(7000 + seed, n_parameters=(5, 12), n_components=(3, 6), n_grades=(3, 7),
+                                 n_constraints=(1, 4), monotone_costs=bool(seed % 2), infeasible_fraction=0.15)
+        new = _solve_or_none(problem, method="highspy", time_limit=20.0)
+        try:
+            old = _solve_or_none(problem, method="cvxpy", time_limit=20.0)
+        except SolverError:
+            continue  # the reference route did not finish; nothing to compare
+        assert (new is None) == (old is None), f"seed {seed}"
+        if new is not None:
+            both += 1
+            assert new.optimal
+            assert new.cost == pytest.approx(old.cost, rel=1e-9, abs=1e-9), f"seed {seed}"
+    assert both >= 25
+
+
+def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
+    rng = np.random.default_rng(5)
+    for target in (0.05, 0.3, 0.667, 0.9, 0.99):
+        weights, h = hull.weight_bounds(target, 2.0)
+        # Eigenvalue vectors on the boundary: scale random directions until P = target.
+        d = rng.dirichlet([0.3, 0.3, 0.3], size=400)
+        d = -np.sort(-d, axis=1)
+        lo = np.zeros(len(d))
+        hi = np.full(len(d), necessary_variance_bound(target, 2.0)) / d[:, 0] * 1.001
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            cov = np.zeros((len(d), 3, 3))
+            cov[:, [0, 1, 2], [0, 1, 2]] = mid[:, None] * d
+            ok = ball_probability(cov, 2.0) >= target
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+        lam = lo[:, None] * d
+        # Random rotations do not matter (P depends on the eigenvalues only): every
+        # passing covariance is below every bound.
+        assert np.all(lam @ weights.T <= h[None, :] * (1 + 1e-12))
+        # Tight: the one-direction weight within 3 % of its closed form.
+        k = int(np.argmin(np.abs(weights - [1.0, 0.0, 0.0]).sum(axis=1)))
+        c_nec = necessary_variance_bound(target, 2.0)
+        assert c_nec <= h[k] <= 1.03 * c_nec
+        # The trace bound sits between the isotropic and the rank-one boundary points.
+        kt = int(np.argmin(np.abs(weights - 1.0).sum(axis=1)))
+        assert h[kt] >= max(c_nec, 3 * sufficient_variance_bound(target, 2.0))
+
+
+def test_search_cuts_never_remove_a_feasible_assignment() -> None:
+    for seed in range(12):
+        problem = random_problem(3000 + seed, monotone_costs=True, infeasible_fraction=0.0)
+        pool = search.SearchPool()
+        solve(problem, method="highspy", pool=pool)
+        grids = np.stack(np.meshgrid(*[np.arange(g) for g in problem.n_grades], indexing="ij"), -1)
+        every = grids.reshape(-1, problem.n_components)
+        feasible = every[problem.min_probability(every) >= problem.target]
+        for point, value, _ in pool.no_goods:
+            assert value < problem.target
+            assert not np.any(np.all(feasible >= point, axis=1))
+        rows = search._HullRows(problem)
+        for i, name in enumerate(problem.constraint_names):
+            for w, basis in pool.hull.get(name, []):
+                row = rows.row(i, w, basis)
+                flat = feasible + problem.offsets[None, :-1]
+                assert np.all(row[flat].sum(axis=1) <= 1.0 + 1e-9)
+
+
+def test_pool_carries_over_targets_and_added_constraints() -> None:
+    base = random_problem(21, n_parameters=(8, 10), n_components=5, n_grades=(4, 6), n_constraints=3,
+                          monotone_costs=True, infeasible_fraction=0.0)
+    pool = search.SearchPool()
+    p_max = float(base.min_probability(base.tightest()))
+    for t in np.linspace(0.2 * p_max, 0.95 * p_max, 5):
+        problem = base.with_target(float(t))
+        got = solve(problem, method="highspy", pool=pool)
+        assert got.cost == pytest.approx(brute_force(problem).cost, abs=1e-9)
+    assert pool.no_goods
+    # A problem with one more constraint reuses the no-goods of the smaller one.
+    sub = dataclasses.replace(base, jacobians=base.jacobians[:2], constraint_names=base.constraint_names[:2])
+    pool = search.SearchPool()
+    solve(sub, method="highspy", pool=pool)
+    held = len(pool.no_goods)
+    res = solve(base, method="highspy", pool=pool)
+    assert res.cuts["no_good"] >= min(held, 1)
+    assert res.cost == pytest.approx(brute_force(base).cost, abs=1e-9)
+
+
+def test_progress_is_called_and_result_json_has_the_certificate() -> None:
+    states = []
+    problem = random_problem(30, n_components=4, n_grades=(4, 6), monotone_costs=True, infeasible_fraction=0.0)
+    res = solve(problem, method="highspy", progress=states.append)
+    assert states and states[-1]["master_solves"] == res.iterations
+    assert all(s["lower_bound"] <= s["upper_bound"] + 1e-9 for s in states)
+    back = json.loads(json.dumps(res.to_dict()))
+    assert back["lower_bound"] == pytest.approx(back["cost"]) and back["gap"] == 0.0 and back["optimal"]
+    assert back["search"]["master_solves"] == res.iterations
+
+
+def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFixture) -> None:
+    from allocator.cli import main
+
+    assert main(["allocate", "shoe_last", "--target", "0.6", "--samples", "0", "--json"]) == 0
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)
+    assert data["optimal"] is True
+    assert data["lower_bound"] == pytest.approx(data["cost"])
+    assert data["gap"] == 0.0
+    assert set(data["search"]) == {"master_solves", "nodes", "cuts"}
+
+
+def test_unknown_method_is_one_clear_error() -> None:
+    with pytest.raises(SolverError, match="method = 'simplex'; allowed"):
+        solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
+
+
+def _readme_performance() -> str:
+    text = (ROOT / "README.md").read_text()
+    start = text.index("Exact allocation scaling")
+    return text[start:start + 3000]
+
+
+@pytest.mark.skipif(not BENCH.exists(), reason="no scaling benchmark record")
+def test_readme_allocation_numbers_come_from_the_benchmark_record() -> None:
+    record = json.loads(BENCH.read_text())
+    text = _readme_performance()
+    paper = record["paper"]
+    assert f"{paper['seconds'] * 1000:.0f} ms" in text
+    assert f"{paper['ratio_brute_over_search']:.1f}×" in text
+    assert f"{record['robust']['solve_total_s']:.1f} s" in text
+    assert f"{record['pareto']['seconds']:.1f} s" in text
+    # Every row of the scaling table: median and max seconds, proven count.
+    for key, row in record["scaling"]["after"].items():
+        n_comp, m = key.split("x")
+        pattern = rf"\| {n_comp} \| {m} \| {row['median_s']:.2f} \| {row['max_s']:.2f} \| {row['proven']}/{row['seeds']} \|"
+        assert re.search(pattern, text), f"README row for {key}"
