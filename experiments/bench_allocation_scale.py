@@ -73,9 +73,10 @@ def _run(problem, method: str, time_limit: float) -> dict[str, Any]:
         res = solve(problem, method=method, time_limit=time_limit)
     except SolverError as exc:
         # The cvxpy route stops with an error at its time limit: no incumbent, no bound.
-        return {"seconds": time.perf_counter() - t0, "optimal": False, "cost": None, "lower_bound": None,
-                "gap": None, "solves": None, "nodes": None, "cuts": None, "error": str(exc)[:120]}
-    return {"seconds": time.perf_counter() - t0, "optimal": res.optimal, "cost": res.cost,
+        return {"target": problem.target, "seconds": time.perf_counter() - t0, "optimal": False, "cost": None,
+                "lower_bound": None, "gap": None, "solves": None, "nodes": None, "cuts": None,
+                "error": str(exc)[:120]}
+    return {"target": problem.target, "seconds": time.perf_counter() - t0, "optimal": res.optimal, "cost": res.cost,
             "lower_bound": res.lower_bound, "gap": res.gap, "solves": res.iterations, "nodes": res.nodes,
             "cuts": int(sum(res.cuts.values()))}
 
@@ -186,6 +187,43 @@ def bench_pareto(time_limit: float) -> dict[str, Any]:
     }
 
 
+def _gap(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
+
+
+def readme_block(record: dict[str, Any]) -> str:
+    """The README's allocation performance text, every number from ``record``."""
+    paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
+    after, before = record["scaling"]["after"], record["scaling"]["before"]
+    limit = next(iter(after.values()))["time_limit_s"]
+    b_limit = next(iter(before.values()))["time_limit_s"] if before else float("nan")
+    lines = [
+        "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load",
+        f"average {record['scaling']['load_before'][0]:.1f} at the start of the table;",
+        "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in",
+        f"{paper['seconds'] * 1000:.0f} ms warm ({paper['solves']} master solves), {paper['ratio_brute_over_search']:.1f}× "
+        f"faster than brute force over its {paper['assignments']:,d} assignments in the same run "
+        f"({paper['brute_force_seconds'] * 1000:.0f} ms) and {paper['ratio_cvxpy_over_search']:.1f}× faster than the cvxpy",
+        f"route ({paper['cvxpy_route_seconds'] * 1000:.0f} ms). The robust all-station case with 20 per-station "
+        f"components takes {robust['solve_total_s']:.1f} s of exact search over its {robust['pose_rounds']} pose rounds;",
+        f"the 13-target Pareto front of that problem {pareto['seconds']:.1f} s with one cut pool "
+        f"({pareto['solves']} master solves, all optimal: {pareto['all_optimal']}).",
+        "",
+        f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance",
+        f"(before: the cvxpy route, {b_limit:g} s, 5 seeds):",
+        "",
+        "| components | constraints | median s | max s | proven | master solves | cuts | worst gap | before: median s | before: proven |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, row in after.items():
+        n_comp, m = key.split("x")
+        old = before.get(key)
+        old_text = f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']}" if old else "– | –"
+        lines.append(f"| {n_comp} | {m} | {row['median_s']:.2f} | {row['max_s']:.2f} | {row['proven']}/{row['seeds']} | "
+                     f"{row['median_solves']:g} | {row['median_cuts']:g} | {_gap(row['worst_gap'])} | {old_text} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="3 seeds per cell")
@@ -193,7 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-limit", type=float, default=10.0, help="per instance, after (s)")
     parser.add_argument("--before-limit", type=float, default=20.0, help="per instance, cvxpy route (s)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--readme", action="store_true", help="print the README text of the record and stop")
     args = parser.parse_args(argv)
+    if args.readme:
+        sys.stdout.write(readme_block(json.loads(args.out.read_text())))
+        return 0
     record: dict[str, Any] = {}
     if args.out.exists():
         # Sections not rerun keep their last record.

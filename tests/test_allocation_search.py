@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from pathlib import Path
 
 import numpy as np
@@ -225,23 +224,17 @@ def test_unknown_method_is_one_clear_error() -> None:
         solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
 
 
-def _readme_performance() -> str:
-    text = (ROOT / "README.md").read_text()
-    start = text.index("Exact allocation scaling")
-    return text[start:start + 3000]
-
-
 @pytest.mark.skipif(not BENCH.exists(), reason="no scaling benchmark record")
 def test_readme_allocation_numbers_come_from_the_benchmark_record() -> None:
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import bench_allocation_scale as bench
+
     record = json.loads(BENCH.read_text())
-    text = _readme_performance()
-    paper = record["paper"]
-    assert f"{paper['seconds'] * 1000:.0f} ms" in text
-    assert f"{paper['ratio_brute_over_search']:.1f}×" in text
-    assert f"{record['robust']['solve_total_s']:.1f} s" in text
-    assert f"{record['pareto']['seconds']:.1f} s" in text
-    # Every row of the scaling table: median and max seconds, proven count.
-    for key, row in record["scaling"]["after"].items():
-        n_comp, m = key.split("x")
-        pattern = rf"\| {n_comp} \| {m} \| {row['median_s']:.2f} \| {row['max_s']:.2f} \| {row['proven']}/{row['seeds']} \|"
-        assert re.search(pattern, text), f"README row for {key}"
+    block = bench.readme_block(record)
+    readme = (ROOT / "README.md").read_text()
+    assert block in readme, "README allocation numbers differ from the record: rerun --readme"
+    # The block carries the record's own figures (a stale or hand-edited record fails above).
+    assert f"{record['paper']['seconds'] * 1000:.0f} ms warm" in block
+    assert block.count("\n| ") == len(record["scaling"]["after"]) + 1

@@ -26,8 +26,6 @@ stays valid when constraints are added).
 from __future__ import annotations
 
 import math
-import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -69,6 +67,12 @@ def _new_highs():
     from allocator.allocation.solvers.highs import _installed
 
     _installed()
+    # One thread: on these small masters HiGHS's worker threads cost more than they give
+    # (the paper case solves in half the time). HiGHS refuses a thread count that differs
+    # from its process-wide scheduler's (model status Not Set), which an earlier solve, e.g.
+    # through cvxpy, may have started with more; so the scheduler is reset first (solves
+    # in this process are sequential; the next solve with other settings starts its own).
+    highspy.Highs.resetGlobalScheduler(True)
     h = highspy.Highs()
     h.setOptionValue("output_flag", False)
     # Gap 0: the search is exact only if every master solve is optimal. The rest was
@@ -77,9 +81,7 @@ def _new_highs():
     # RENS), in a cut pool of thousands of rows and in strong branching, not in nodes;
     # without them a solve is ~4× faster. Feasibility jump and restarts off as in the
     # cvxpy adapter (solvers/highs.py), presolve off (the master changes every solve).
-    # No "threads" option: HiGHS refuses to run (status Not Set) when it differs from
-    # the thread count of its process-wide scheduler, e.g. after a solve through cvxpy.
-    options = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0, "presolve": "off",
+    options = {"mip_rel_gap": 0.0, "mip_abs_gap": 0.0, "threads": 1, "presolve": "off",
                "mip_heuristic_run_feasibility_jump": False, "mip_allow_restart": False,
                "mip_heuristic_effort": 0.0, "mip_heuristic_run_rins": False, "mip_heuristic_run_rens": False,
                "mip_heuristic_run_root_reduced_cost": False, "mip_pool_soft_limit": 100,
@@ -232,7 +234,6 @@ def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
     t = problem.target
     g = point.copy()
     costs = problem.costs
-    J = problem.n_components
     while True:
         value = float(problem.min_probability(g))
         if value >= t:
@@ -257,11 +258,12 @@ def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
         if not ok.any():
             break
         g = cand[int(np.argmax(np.where(ok, saving, -np.inf)))]
-    del J
     return g
 
 
-def _orders(n_comp: int, rng: np.random.Generator) -> list[np.ndarray]:
+def _orders(n_comp: int) -> list[np.ndarray]:
+    # Cyclic rotations of the component order, as in the cvxpy route: each reaches
+    # another minimal failing point, hence another cut.
     shifts = np.unique(np.linspace(0, n_comp, num=min(n_comp, _ORDERS), endpoint=False).astype(int))
     return [np.roll(np.arange(n_comp), -k) for k in shifts]
 
@@ -325,7 +327,7 @@ def search(
     best_cost = float(problem.cost(best))
     # Every component at its cheapest grade: the trivial bound, until a master solve.
     lower = float(sum(float(c.min()) for c in problem.costs))
-    orders = _orders(problem.n_components, np.random.default_rng(0))
+    orders = _orders(problem.n_components)
     solves = 0
     status = "optimal"
 
