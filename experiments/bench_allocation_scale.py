@@ -33,6 +33,7 @@ import os
 import platform
 import statistics
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -197,17 +198,22 @@ def readme_block(record: dict[str, Any]) -> str:
     after, before = record["scaling"]["after"], record["scaling"]["before"]
     limit = next(iter(after.values()))["time_limit_s"]
     b_limit = next(iter(before.values()))["time_limit_s"] if before else float("nan")
-    lines = [
-        "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load",
-        f"average {record['scaling']['load_before'][0]:.1f} at the start of the table;",
-        "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in",
-        f"{paper['seconds'] * 1000:.0f} ms warm ({paper['solves']} master solves), {paper['ratio_brute_over_search']:.1f}× "
-        f"faster than brute force over its {paper['assignments']:,d} assignments in the same run "
-        f"({paper['brute_force_seconds'] * 1000:.0f} ms) and {paper['ratio_cvxpy_over_search']:.1f}× faster than the cvxpy",
-        f"route ({paper['cvxpy_route_seconds'] * 1000:.0f} ms). The robust all-station case with 20 per-station "
-        f"components takes {robust['solve_total_s']:.1f} s of exact search over its {robust['pose_rounds']} pose rounds;",
-        f"the 13-target Pareto front of that problem {pareto['seconds']:.1f} s with one cut pool "
-        f"({pareto['solves']} master solves, all optimal: {pareto['all_optimal']}).",
+    assignments = f"{paper['assignments']:,d}".replace(",", " ")
+    prose = (
+        "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
+        f"average {record['scaling']['load_before'][0]:.1f} at the start of the table; "
+        "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in "
+        f"{paper['seconds'] * 1000:.0f} ms warm ({paper['solves']} master solves), "
+        f"{paper['ratio_brute_over_search']:.1f}× faster than brute force over its "
+        f"{assignments} assignments in the same run "
+        f"({paper['brute_force_seconds'] * 1000:.0f} ms) and {paper['ratio_cvxpy_over_search']:.1f}× faster than "
+        f"the cvxpy route ({paper['cvxpy_route_seconds'] * 1000:.0f} ms). The robust all-station case with 20 "
+        f"per-station components takes {robust['solve_total_s']:.1f} s of exact search over its "
+        f"{robust['pose_rounds']} pose rounds; the 13-target Pareto front of that problem "
+        f"{pareto['seconds']:.1f} s with one cut pool ({pareto['solves']} master solves, "
+        f"{'all' if pareto['all_optimal'] else 'not all'} proven optimal)."
+    )
+    lines = textwrap.wrap(prose, width=90) + [
         "",
         f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance",
         f"(before: the cvxpy route, {b_limit:g} s, 5 seeds):",

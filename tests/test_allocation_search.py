@@ -236,5 +236,7 @@ def test_readme_allocation_numbers_come_from_the_benchmark_record() -> None:
     readme = (ROOT / "README.md").read_text()
     assert block in readme, "README allocation numbers differ from the record: rerun --readme"
     # The block carries the record's own figures (a stale or hand-edited record fails above).
-    assert f"{record['paper']['seconds'] * 1000:.0f} ms warm" in block
+    flat = " ".join(block.split())
+    assert f"{record['paper']['seconds'] * 1000:.0f} ms warm" in flat
+    assert f"{record['paper']['ratio_brute_over_search']:.1f}× faster than brute force" in flat
     assert block.count("\n| ") == len(record["scaling"]["after"]) + 1
