@@ -221,12 +221,41 @@ class _HullRows:
         return self.weights[k], vecs
 
 
-def _minimal_failing(problem: AllocationProblem, point: np.ndarray, order) -> tuple[np.ndarray, float]:
-    """Tighten component by component (in ``order``) while the point still fails."""
-    from allocator.allocation.exact import _minimal_failing as tighten
+def _minimal_failing(problem: AllocationProblem, point: np.ndarray,
+                     orders: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Minimal failing points below a failing ``point``, one per component order.
 
-    g, p, _ = tighten(problem, point, list(order))
-    return g, p
+    Along each order, component by component, the component moves to the tightest grade
+    at which the point still fails (as in the cvxpy route); all orders advance together,
+    so every step is one batched probability call instead of one per order.
+
+    Returns the points ``(O, J)`` and their smallest group values ``(O,)``.
+    """
+    target = problem.target
+    order = np.asarray(orders)
+    n_orders = order.shape[0]
+    g = np.repeat(point[None, :], n_orders, axis=0)
+    rows_all = np.arange(n_orders)
+    for step in range(order.shape[1]):
+        comp = order[:, step]
+        cur = g[rows_all, comp]
+        if not cur.any():
+            continue
+        rows = np.repeat(rows_all, cur)
+        grades = np.concatenate([np.arange(c) for c in cur])
+        cand = g[rows].copy()
+        cand[np.arange(len(rows)), comp[rows]] = grades
+        fails = problem.min_probability(cand) < target
+        start = 0
+        for o in range(n_orders):
+            k = int(cur[o])
+            seg = fails[start:start + k]
+            start += k
+            # Start of the trailing run of failures (robust to rounding at the boundary).
+            while k > 0 and seg[k - 1]:
+                k -= 1
+            g[o, comp[o]] = k
+    return g, np.atleast_1d(problem.min_probability(g))
 
 
 def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
@@ -369,9 +398,9 @@ def search(
             report()
             break
         added = 0
-        for order in orders:
-            point, value = _minimal_failing(problem, cand, order)
-            if pool.add_no_good(point, value, name_set):
+        points, values = _minimal_failing(problem, cand, orders)
+        for point, value in zip(points, values):
+            if pool.add_no_good(point, float(value), name_set):
                 master.add_no_good(point)
                 counts["no_good"] += 1
                 added += 1
