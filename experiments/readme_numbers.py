@@ -3,7 +3,8 @@
 Every number the README states about results or speed sits between a pair of markers
 ``<!-- numbers:NAME -->`` … ``<!-- /numbers:NAME -->`` and is rendered here from a record
 under ``experiments/results/``: ``reproduce.json`` (the summary of an ``allocator
-reproduce`` run) and the benchmark records. ``tests/test_readme_numbers.py`` fails when the
+reproduce`` run) and the benchmark records (``benchmark.json``,
+``bench_allocation_scale.json``). ``tests/test_readme_numbers.py`` fails when the
 README and this rendering disagree, and when the reproduce record disagrees with what the
 code computes now.
 
@@ -149,9 +150,17 @@ def block_performance_mc() -> str:
     return "\n".join(lines)
 
 
+def block_performance_allocation() -> str:
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import bench_allocation_scale
+
+    return bench_allocation_scale.readme_block(_load("bench_allocation_scale.json"))
+
+
 BLOCKS: dict[str, Callable[[], str]] = {
     "table1": block_table1,
     "performance-mc": block_performance_mc,
+    "performance-allocation": block_performance_allocation,
 }
 
 

@@ -118,4 +118,5 @@ def test_user_poses_with_an_angle_limit(machines):
     values = [so.joint_bound(machine, res.grades, station="cut", pose=p, radius=0.05, angle_limit=60e-6)["p_joint_bound"]
               for p in poses]
     assert res.joint_bound == pytest.approx(min(values), rel=1e-9)
-    assert res.critical.pose == poses[int(np.argmin(values))]
+    # The critical pose is one where the bound is least (these two poses tie by symmetry).
+    assert values[poses.index(res.critical.pose)] == pytest.approx(min(values), rel=1e-9)

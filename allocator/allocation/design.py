@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.allocation import AllocationProblem, AllocationResult, relax, solve
+from allocator.allocation.search import SearchPool
 from allocator.errors import AllocatorError
 from allocator.model.machine import Component, Machine
 from allocator.model.tolerances import component_bands
@@ -215,6 +216,7 @@ def allocate(
     max_rounds: int = 20,
     grid: Any = None,
     angle_limit: float | None = None,
+    progress: Callable[[dict], None] | None = None,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -242,6 +244,8 @@ def allocate(
         ``P(e_v ≤ r) · P(deviation ≤ θ)`` (a lower bound of the joint probability by the
         Gaussian correlation inequality) at every constraint pose, the critical-pose search
         minimises that product, and the Monte Carlo check estimates the joint probability.
+    progress
+        Called with the search state after every master solve (plus ``"pose_round"``).
 
     Notes
     -----
@@ -280,20 +284,25 @@ def allocate(
 
     rounds = 0
     exact_time = 0.0
+    # Cuts carry over between pose rounds: the constraint set only grows.
+    pool = SearchPool()
     while True:
         rounds += 1
         problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                                 angle_limit=theta)
-        result = solve(problem, solver=solver, time_limit=time_limit)
+        step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
+        result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
         exact_time += result.solve_time_s
+        if poses is not None:
+            break  # a user's pose list defines the problem: no workspace search
         crit = critical(result.grades, chosen)
-        if poses is not None or value(crit) >= target - 1e-12 or rounds >= max_rounds:
+        if value(crit) >= target - 1e-12 or rounds >= max_rounds:
             break
         constraints.append((crit.station, crit.pose))
     if poses is not None:
         # With a user's pose list the constraint set is the definition of the problem.
-        names = list(result.probabilities)
-        per_pose = [result.probabilities[names[i]] for i in range(len(constraints))]
+        names = [_label(st, p) for st, p in constraints]
+        per_pose = [result.probabilities[name] for name in names]
         if theta is not None:
             per_pose = [p * result.probabilities[TILT_PREFIX + names[i]] for i, p in enumerate(per_pose)]
         i = int(np.argmin(per_pose))
