@@ -322,6 +322,15 @@ def test_every_command_on_any_number_of_variables(ndim, capsys: pytest.CaptureFi
     feasible = [p["cost"] for p in par["front"] if p.get("feasible", True)]
     assert feasible == sorted(feasible)
 
+    out = path.parent / f"study{n}"
+    assert main(["report", model, "--out", str(out), "--radius", str(r), "--samples", "0"]) == 0
+    capsys.readouterr()
+    study = json.loads((out / "results.json").read_text())
+    assert study["allocation"]["design"]["cost"] == pytest.approx(alloc["cost"], rel=1e-12)
+    assert set(study["orientation"]["orientation_sweep"]["fixed"]) == set(names) - {study["orientation"]["orientation_sweep"]["variable"]}
+    for rel in study["figures"].values():
+        assert (out / rel).is_file()
+
 
 def test_grid_option(ndim, capsys: pytest.CaptureFixture[str]) -> None:
     n, path, machine = ndim
@@ -356,8 +365,6 @@ def test_vmc_3axis_through_the_same_commands(capsys: pytest.CaptureFixture[str])
     assert sens["workspace"]["rule"] == "tensor Gauss-Legendre"
     sim = run_json(["simulate", "vmc_3axis", "--radius", "0.02"], capsys)
     assert 0 < sim["exact"] < 1
-    if any(c.cost is None for c in vmc.components.values()):
-        pytest.skip("vmc_3axis has no cost models in this tree: allocate and pareto need them")
     alloc = run_json(["allocate", "vmc_3axis", "--radius", "0.02", "--samples", "20000"], capsys)
     assert alloc["optimal"] is True
     par = run_json(["pareto", "vmc_3axis", "--targets", "0.6,0.7", "--radius", "0.02"], capsys)
