@@ -217,8 +217,10 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
             f"exact P {d['probability']:.4f} at its own critical pose (station {d['critical']['station']}, "
             f"{_pose(d['critical']['pose'])})"
             + (f"; Monte Carlo {mc['p']:.4f} [{mc['ci'][0]:.4f}, {mc['ci'][1]:.4f}]" if mc else "") + ".",
-            f"Proven optimal: {d['optimal']} ({a['iterations']} master solves, {d['exact_time_s']:.2f} s of exact "
-            f"search over {d['pose_rounds']} pose round(s)).",
+            (f"Proven optimal ({a['iterations']} master solves, {d['exact_time_s']:.2f} s of exact search over "
+             f"{d['pose_rounds']} pose round(s))." if d["optimal"] else
+             f"Not proven optimal: the search stopped at its time limit with the best grades found, a certified "
+             f"lower bound {a.get('lower_bound', float('nan')):.1f} and a gap of {100 * (a.get('gap') or 0):.1f} %."),
             "",
             "| scheme | cost | P at its critical pose | meets target | optimum saves |",
             "|---|---|---|---|---|",
@@ -227,14 +229,17 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
             "",
             "Least cost against the target (the constraint poses of the optimum):",
             "",
-            "| target | least cost | P | grades |",
-            "|---|---|---|---|",
+            "| target | least cost | P | proven | grades |",
+            "|---|---|---|---|---|",
         ]
         for p in alloc["pareto"]:
             if p["feasible"]:
-                lines.append(f"| {p['target']:.4f} | {p['cost']:.1f} | {p['probability']:.4f} | {_grades(p['grades'])} |")
+                res = p["result"]
+                proven = "yes" if res.get("optimal") else f"no (gap {100 * (res.get('gap') or 0):.1f} %)"
+                lines.append(f"| {p['target']:.4f} | {p['cost']:.1f} | {p['probability']:.4f} | {proven} | "
+                             f"{_grades(p['grades'])} |")
             else:
-                lines.append(f"| {p['target']:.4f} | unreachable | — | — |")
+                lines.append(f"| {p['target']:.4f} | unreachable | — | — | — |")
         if "pareto" in f:
             lines += ["", f"![pareto]({f['pareto']})"]
     return "\n".join(lines) + "\n"
