@@ -79,7 +79,11 @@ class OrientationSweep:
             out[k] = {"at_max": float(self.values[i]), "max_rad": float(v[i]),
                       "at_min": float(self.values[j]), "min_rad": float(v[j])}
         i = int(np.argmax(self.deviation))
-        out["tilt"] = {"at_max": float(self.values[i]), "max_rad": float(self.deviation[i])}
+        dev = self.deviation
+        # A deviation flat to rounding has no meaningful place of its maximum.
+        flat = bool(np.ptp(dev) <= 1e-9 * max(float(np.abs(dev).max()), 1e-300))
+        out["tilt"] = {"at_max": float(self.values[i]), "max_rad": float(dev[i]), "min_rad": float(dev.min()),
+                       "constant": flat}
         return out
 
     def to_dict(self) -> dict[str, Any]:

@@ -80,7 +80,9 @@ def orientation_analysis(
         f"  max eps_x {mx['x']['max_rad'] * 1e6:.2f} urad at {sw.variable} = {mx['x']['at_max']:.4g} {u}; "
         f"max eps_y {mx['y']['max_rad'] * 1e6:.2f} urad at {mx['y']['at_max']:.4g} {u}; "
         f"eps_z {mx['z']['min_rad'] * 1e6:.2f}..{mx['z']['max_rad'] * 1e6:.2f} urad",
-        f"  max tool-axis deviation {mx['tilt']['max_rad'] * 1e6:.2f} urad at {mx['tilt']['at_max']:.4g} {u}",
+        (f"  tool-axis deviation {mx['tilt']['max_rad'] * 1e6:.2f} urad, constant along {sw.variable}"
+         if mx["tilt"]["constant"] else
+         f"  max tool-axis deviation {mx['tilt']['max_rad'] * 1e6:.2f} urad at {mx['tilt']['at_max']:.4g} {u}"),
     ])
     return Section({"orientation_sweep": sw.to_dict()}, text, figs)
 
