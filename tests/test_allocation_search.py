@@ -46,13 +46,18 @@ def _solve_or_none(problem: AllocationProblem, **kw):
         return None
 
 
-def test_proven_optima_equal_brute_force_on_200_instances() -> None:
+# "lazy" also cuts the failing points HiGHS passes on its way to each optimum.
+METHODS = ("highspy", "lazy")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_proven_optima_equal_brute_force_on_200_instances(method: str) -> None:
     n_infeasible = n_cut = 0
     largest = 0
     for seed in range(200):
         problem = _sized(seed)
         oracle = brute_force(problem)
-        result = _solve_or_none(problem, method="highspy")
+        result = _solve_or_none(problem, method=method)
         assert (oracle is None) == (result is None), f"seed {seed}: feasibility disagrees"
         largest = max(largest, problem.n_assignments)
         if oracle is None:
@@ -71,13 +76,14 @@ def test_proven_optima_equal_brute_force_on_200_instances() -> None:
     assert n_cut >= 40
 
 
-def test_grouped_instances_equal_brute_force() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_grouped_instances_equal_brute_force(method: str) -> None:
     checked = 0
     for seed in range(30):
         base = random_problem(4000 + seed, n_constraints=(2, 4), monotone_costs=bool(seed % 2))
         grouped = dataclasses.replace(base, groups=tuple(i // 2 for i in range(base.n_constraints)))
         ref = brute_force(grouped)
-        got = _solve_or_none(grouped, method="highspy")
+        got = _solve_or_none(grouped, method=method)
         assert (ref is None) == (got is None)
         if ref is not None:
             checked += 1
@@ -92,12 +98,13 @@ def _hard(seed: int) -> AllocationProblem:
                           monotone_costs=True, infeasible_fraction=0.0, target=0.3)
 
 
-def test_time_limited_runs_bracket_the_optimum() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     stopped = 0
     for seed in (2, 3, 4, 5, 7):
         problem = _hard(seed)
         oracle = brute_force(problem)
-        res = solve(problem, method="highspy", time_limit=0.02)
+        res = solve(problem, method=method, time_limit=0.02)
         # The incumbent is always a passing assignment; the bound is below the optimum.
         assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
         assert res.lower_bound <= oracle.cost + 1e-9 <= res.cost + 2e-9, f"seed {seed}"
@@ -157,11 +164,12 @@ def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
         assert h[kt] >= max(c_nec, 3 * sufficient_variance_bound(target, 2.0))
 
 
-def test_search_cuts_never_remove_a_feasible_assignment() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_search_cuts_never_remove_a_feasible_assignment(method: str) -> None:
     for seed in range(12):
         problem = random_problem(3000 + seed, monotone_costs=True, infeasible_fraction=0.0)
         pool = search.SearchPool()
-        solve(problem, method="highspy", pool=pool)
+        solve(problem, method=method, pool=pool)
         grids = np.stack(np.meshgrid(*[np.arange(g) for g in problem.n_grades], indexing="ij"), -1)
         every = grids.reshape(-1, problem.n_components)
         feasible = every[problem.min_probability(every) >= problem.target]
@@ -220,7 +228,28 @@ def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFi
 
 
 def test_unknown_method_is_one_clear_error() -> None:
-    with pytest.raises(SolverError, match="method = 'simplex'; allowed"):
+    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'lazy', 'cvxpy'"):
         solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
 
 
+
+
+def test_lazy_mode_sees_the_integer_points_highs_stores() -> None:
+    # The lazy route rests on kCallbackMipSolution reporting the points HiGHS stores:
+    # each must be an assignment meeting every row of the master, the optimum among them.
+    problem = _hard(2)
+    master = search._Master(problem)
+    seen: list[np.ndarray] = []
+    master.watch(seen.append)
+    no_goods = [np.full(problem.n_components, 1), np.array([2, 0, 3, 1, 0, 2])[:problem.n_components]]
+    for point in no_goods:
+        master.add_no_good(np.minimum(point, np.array(problem.n_grades) - 1))
+    state, cand, bound = master.solve(10.0)
+    assert state == "optimal" and seen
+    assert any(np.array_equal(point, cand) for point in seen)
+    assert bound == pytest.approx(problem.cost(cand))
+    for point in seen:
+        assert all(0 <= k < n for k, n in zip(point, problem.n_grades))
+        for ng in no_goods:
+            ng = np.minimum(ng, np.array(problem.n_grades) - 1)
+            assert np.any(point < ng), "a reported point violates a no-good row"

@@ -17,6 +17,12 @@ loosen greedily), which is an upper bound. The search stops when the master's ca
 passes (it is then optimal) or the lower bound reaches the incumbent's cost; at the time
 limit it returns the incumbent with its certified lower bound and gap.
 
+In lazy mode (``lazy=True``) every integer-feasible point HiGHS stores on its way to a
+master optimum is checked too, through its MIP solution callback, and the failing ones
+are cut with the optimum: more cuts per master solve, hence fewer solves. (HiGHS 1.16
+declares a lazy-constraint callback but never calls it, so the cuts cannot enter the
+tree during the solve itself.)
+
 Cuts live in a :class:`SearchPool` keyed by constraint name, so that they carry over
 between targets (Pareto front: hull weights hold at every target, a no-good from a point
 whose value is ``p`` at every target above ``p``) and between pose rounds (a no-good
@@ -150,6 +156,26 @@ class _Master:
         self.rows = 0
         self.nodes = 0
 
+    def decode(self, x: np.ndarray) -> np.ndarray:
+        return np.array([int(np.argmax(x[self.offsets[j]:self.offsets[j + 1]]))
+                         for j in range(self.problem.n_components)], dtype=np.int64)
+
+    def watch(self, check: Callable[[np.ndarray], None]) -> None:
+        """Hand every integer-feasible point HiGHS stores during a solve to ``check``.
+
+        HiGHS 1.16 declares ``kCallbackMipDefineLazyConstraints`` but its MIP solver never
+        calls it, and the callback input has no fields for rows, so lazy constraints
+        cannot be added inside the tree. ``kCallbackMipSolution`` does report each point
+        that becomes or competes for the incumbent; the search checks those with the
+        oracle and cuts the failing ones too once the solve ends. Stopping the solve at
+        the first failing point (through ``kCallbackMipInterrupt``) was measured and lost:
+        about twice the master solves, each from scratch.
+        """
+        def on_solution(e) -> None:
+            check(self.decode(np.asarray(e.data_out.mip_solution)))
+
+        self.h.cbMipSolution.subscribe(on_solution)
+
     def add_le(self, coeffs: np.ndarray) -> None:
         nz = np.flatnonzero(coeffs)
         self.h.addRow(-self.inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), coeffs[nz].astype(float))
@@ -171,10 +197,7 @@ class _Master:
         self.nodes += int(max(info.mip_node_count, 0))
         ms = self.hs.HighsModelStatus
         if status == ms.kOptimal:
-            x = np.asarray(h.getSolution().col_value)
-            idx = np.array([int(np.argmax(x[self.offsets[j]:self.offsets[j + 1]]))
-                            for j in range(self.problem.n_components)], dtype=np.int64)
-            return "optimal", idx, float(info.objective_function_value)
+            return "optimal", self.decode(np.asarray(h.getSolution().col_value)), float(info.objective_function_value)
         if status in (ms.kTimeLimit, ms.kIterationLimit, ms.kInterrupt):
             bound = float(info.mip_dual_bound)
             return "time_limit", None, bound if math.isfinite(bound) else -math.inf
@@ -303,6 +326,7 @@ def search(
     time_limit: float = 60.0,
     pool: SearchPool | None = None,
     progress: Progress | None = None,
+    lazy: bool = False,
 ) -> AllocationResult:
     """Least-cost assignment with ``min`` group value ``≥ target``, or the best found by the time limit.
 
@@ -320,6 +344,9 @@ def search(
     progress
         Called after every master solve with the search state (``elapsed_s``,
         ``lower_bound``, ``upper_bound``, ``master_solves``, ``cuts``).
+    lazy
+        Also check every integer-feasible point HiGHS stores on its way to each master
+        optimum, and cut those that fail too (more cuts per master solve, fewer solves).
 
     Returns
     -------
@@ -365,38 +392,18 @@ def search(
             progress({"elapsed_s": time.perf_counter() - start, "lower_bound": lower, "upper_bound": best_cost,
                       "master_solves": solves, "cuts": dict(counts), "nodes": master.nodes})
 
-    while True:
-        remaining = time_limit - (time.perf_counter() - start)
-        if remaining <= 0:
-            status = "time_limit"
-            break
-        solves += 1
-        state, cand, bound = master.solve(remaining)
-        if state == "time_limit":
-            lower = max(lower, bound)
-            status = "time_limit"
-            break
-        if state == "error":
-            raise SolverError(f"HiGHS master failed at solve {solves} (model status "
-                              f"{master.h.modelStatusToString(master.h.getModelStatus())}); try method='cvxpy'")
-        lower = max(lower, bound)
-        probs = problem.probabilities(cand)
-        groups = problem.combine(probs)
-        if groups.min() >= problem.target:
-            best, best_cost = cand, float(problem.cost(cand))
-            lower = best_cost
-            report()
-            break
-        if lower >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
-            report()
-            break
+    def close() -> bool:
+        return lower >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+
+    def cut_at(cand: np.ndarray, probs: np.ndarray) -> int:
+        """Repair a failing candidate into the incumbent and add its cuts; the number added."""
+        nonlocal best, best_cost
         fixed = _repair(problem, cand)
         c_fixed = float(problem.cost(fixed))
         if c_fixed < best_cost:
             best, best_cost = fixed, c_fixed
-        if lower >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
-            report()
-            break
+        if close():
+            return 0
         added = 0
         points, values = _minimal_failing(problem, cand, orders)
         for point, value in zip(points, values):
@@ -413,6 +420,60 @@ def search(
                     master.add_le(row)
                     counts["hull"] += 1
                     added += 1
+        return added
+
+    # Failing points HiGHS stored on its way to each optimum (lazy mode): cut as well.
+    failing: list[tuple[np.ndarray, np.ndarray]] = []
+    if lazy:
+        def check(point: np.ndarray) -> None:
+            probs = problem.probabilities(point)
+            if problem.combine(probs).min() < problem.target:
+                failing.append((point.copy(), probs))
+
+        master.watch(check)
+
+    while True:
+        remaining = time_limit - (time.perf_counter() - start)
+        if remaining <= 0:
+            status = "time_limit"
+            break
+        solves += 1
+        failing.clear()
+        state, cand, bound = master.solve(remaining)
+        if state == "time_limit":
+            lower = max(lower, bound)
+            status = "time_limit"
+            break
+        if state == "error":
+            raise SolverError(f"HiGHS master failed at solve {solves} (model status "
+                              f"{master.h.modelStatusToString(master.h.getModelStatus())}); try method='cvxpy'")
+        lower = max(lower, bound)
+        probs = problem.probabilities(cand)
+        groups = problem.combine(probs)
+        if groups.min() >= problem.target:
+            best, best_cost = cand, float(problem.cost(cand))
+            lower = best_cost
+            report()
+            break
+        if close():
+            report()
+            break
+        held = len(pool.no_goods)
+        added = cut_at(cand, probs)
+        fresh = [p for p, _, _ in pool.no_goods[held:]]
+        seen = {cand.tobytes()}
+        for point, pp in failing:
+            if close() or time.perf_counter() - start >= time_limit:
+                break
+            if point.tobytes() in seen or any(np.all(point >= g) for g in fresh):
+                continue  # the cuts added this round already exclude it
+            seen.add(point.tobytes())
+            held = len(pool.no_goods)
+            added += cut_at(point, pp)
+            fresh.extend(p for p, _, _ in pool.no_goods[held:])
+        if close():
+            report()
+            break
         if not added:
             raise SolverError(f"HiGHS master returned an excluded candidate at solve {solves}; try method='cvxpy'")
         report()
@@ -432,7 +493,7 @@ def search(
         iterations=solves,
         cuts=dict(counts),
         solve_time_s=elapsed,
-        solver="HIGHS-persistent",
+        solver="HIGHS-persistent-lazy" if lazy else "HIGHS-persistent",
         status=status,
         target=problem.target,
         radius=problem.radius,
