@@ -46,8 +46,8 @@ def _solve_or_none(problem: AllocationProblem, **kw):
         return None
 
 
-# "lazy" also cuts the failing points HiGHS passes on its way to each optimum.
-METHODS = ("highspy", "lazy")
+# "solutions" also cuts the failing points HiGHS passes on its way to each optimum.
+METHODS = ("highspy", "solutions")
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -228,14 +228,14 @@ def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFi
 
 
 def test_unknown_method_is_one_clear_error() -> None:
-    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'lazy', 'cvxpy'"):
+    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'solutions', 'cvxpy'"):
         solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
 
 
 
 
-def test_lazy_mode_sees_the_integer_points_highs_stores() -> None:
-    # The lazy route rests on kCallbackMipSolution reporting the points HiGHS stores:
+def test_solutions_mode_sees_the_integer_points_highs_stores() -> None:
+    # The solutions route rests on kCallbackMipSolution reporting the points HiGHS stores:
     # each must be an assignment meeting every row of the master, the optimum among them.
     problem = _hard(2)
     master = search._Master(problem)

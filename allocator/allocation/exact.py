@@ -381,7 +381,7 @@ def solve(
         ``"auto"`` (default): batched enumeration for problems of at most 10⁴
         probability evaluations, else the persistent HiGHS master with hull cuts
         (:mod:`allocator.allocation.search`) when ``solver="HIGHS"`` and highspy is
-        installed, else the cvxpy route. ``"highspy"`` forces the former; ``"lazy"`` the
+        installed, else the cvxpy route. ``"highspy"`` forces the former; ``"solutions"`` the
         same master with every integer-feasible point HiGHS stores on its way to each
         optimum checked by the oracle and cut when it fails too (lazy constraints emulated
         through the MIP solution callback: HiGHS 1.16 never calls its lazy-constraint
@@ -411,9 +411,9 @@ def solve(
     """
     from allocator.allocation import search
 
-    if method not in ("auto", "highspy", "lazy", "cvxpy"):
-        raise SolverError(f"method = {method!r}; allowed: 'auto', 'highspy', 'lazy', 'cvxpy'")
-    use_highspy = method in ("highspy", "lazy") or (
+    if method not in ("auto", "highspy", "solutions", "cvxpy"):
+        raise SolverError(f"method = {method!r}; allowed: 'auto', 'highspy', 'solutions', 'cvxpy'")
+    use_highspy = method in ("highspy", "solutions") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:
         return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
@@ -432,4 +432,4 @@ def solve(
             return found
     return search.search(problem, time_limit=time_limit,
                          pool=pool if isinstance(pool, search.SearchPool) else None, progress=progress,
-                         lazy=method == "lazy")
+                         every_solution=method == "solutions")

@@ -17,7 +17,7 @@ loosen greedily), which is an upper bound. The search stops when the master's ca
 passes (it is then optimal) or the lower bound reaches the incumbent's cost; at the time
 limit it returns the incumbent with its certified lower bound and gap.
 
-In lazy mode (``lazy=True``) every integer-feasible point HiGHS stores on its way to a
+With ``every_solution=True`` every integer-feasible point HiGHS stores on its way to a
 master optimum is checked too, through its MIP solution callback, and the failing ones
 are cut with the optimum: more cuts per master solve, hence fewer solves. (HiGHS 1.16
 declares a lazy-constraint callback but never calls it, so the cuts cannot enter the
@@ -326,7 +326,7 @@ def search(
     time_limit: float = 60.0,
     pool: SearchPool | None = None,
     progress: Progress | None = None,
-    lazy: bool = False,
+    every_solution: bool = False,
 ) -> AllocationResult:
     """Least-cost assignment with ``min`` group value ``≥ target``, or the best found by the time limit.
 
@@ -344,7 +344,7 @@ def search(
     progress
         Called after every master solve with the search state (``elapsed_s``,
         ``lower_bound``, ``upper_bound``, ``master_solves``, ``cuts``).
-    lazy
+    every_solution
         Also check every integer-feasible point HiGHS stores on its way to each master
         optimum, and cut those that fail too (more cuts per master solve, fewer solves).
 
@@ -422,9 +422,9 @@ def search(
                     added += 1
         return added
 
-    # Failing points HiGHS stored on its way to each optimum (lazy mode): cut as well.
+    # Failing points HiGHS stored on its way to each optimum (every_solution): cut as well.
     failing: list[tuple[np.ndarray, np.ndarray]] = []
-    if lazy:
+    if every_solution:
         def check(point: np.ndarray) -> None:
             probs = problem.probabilities(point)
             if problem.combine(probs).min() < problem.target:
@@ -493,7 +493,7 @@ def search(
         iterations=solves,
         cuts=dict(counts),
         solve_time_s=elapsed,
-        solver="HIGHS-persistent-lazy" if lazy else "HIGHS-persistent",
+        solver="HIGHS-persistent-solutions" if every_solution else "HIGHS-persistent",
         status=status,
         target=problem.target,
         radius=problem.radius,

@@ -1,6 +1,6 @@
-"""The persistent-HiGHS search with and without its lazy mode, on the scaling instances.
+"""The persistent-HiGHS search with and without cutting every stored solution, on the scaling instances.
 
-``method="highspy"`` cuts each master optimum only; ``method="lazy"`` also checks every
+``method="highspy"`` cuts each master optimum only; ``method="solutions"`` also checks every
 integer-feasible point HiGHS stores on its way to that optimum (MIP solution callback)
 and cuts the failing ones. Both run on the same instances of
 ``experiments/bench_allocation_scale.py`` in one process, alternating which goes first
@@ -8,7 +8,7 @@ per seed; the machine load (``os.getloadavg()``) is recorded before and after.
 
 Usage::
 
-    python experiments/bench_allocation_lazy.py [--seeds 4] [--time-limit 10] [--cells 10x6,20x6,20x24,40x24]
+    python experiments/bench_allocation_solutions.py [--seeds 4] [--time-limit 10] [--cells 10x6,20x6,20x24,40x24]
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from allocator.allocation.exact import solve  # noqa: E402
 from allocator.report.io import write_json  # noqa: E402
 from bench_allocation_scale import scaling_instance  # noqa: E402
 
-DEFAULT_OUT = _HERE / "results" / "bench_allocation_lazy.json"
-METHODS = ("highspy", "lazy")
+DEFAULT_OUT = _HERE / "results" / "bench_allocation_solutions.json"
+METHODS = ("highspy", "solutions")
 
 
 def _load() -> list[float]:
@@ -69,9 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     for n_comp, m in cells:
         cell = run_cell(n_comp, m, args.seeds, args.time_limit)
         record["cells"].append(cell)
-        a, b = cell["highspy"], cell["lazy"]
+        a, b = cell["highspy"], cell["solutions"]
         print(f"{n_comp:>3} × {m:<3} highspy median {a['median_s']:6.2f} s proven {a['proven']}/{a['seeds']} "
-              f"gap {a['median_gap']:.4f} | lazy median {b['median_s']:6.2f} s proven {b['proven']}/{b['seeds']} "
+              f"gap {a['median_gap']:.4f} | solutions median {b['median_s']:6.2f} s proven {b['proven']}/{b['seeds']} "
               f"gap {b['median_gap']:.4f}", flush=True)
     record["load_after"] = _load()
     write_json(args.out, record)
