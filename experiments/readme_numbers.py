@@ -10,7 +10,7 @@ code computes now.
 
 Usage::
 
-    python experiments/readme_numbers.py record      # run reproduce, save experiments/results/reproduce.json
+    python experiments/readme_numbers.py record      # run reproduce and the five_axis example, save their records
     python experiments/readme_numbers.py write       # rewrite the README's marked blocks from the records
     python experiments/readme_numbers.py check       # exit 1 when the README disagrees with the records
 """
@@ -28,6 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 README = ROOT / "README.md"
 REPRODUCE_RECORD = RESULTS / "reproduce.json"
+FIVE_AXIS_RECORD = RESULTS / "five_axis_example.json"
+FIVE_AXIS_EXAMPLE = {"station": "spindle", "pose": {"x": 150.0, "y": -100.0, "z": -380.0, "a": -60.0, "c": 135.0},
+                     "target": 0.9, "radius": 0.025, "mc_samples": 1_000_000, "seed": 0}
 
 LABELS = {"primary": "primary", "way1": "Way 1", "way2": "Way 2", "way2_with_way1": "Way 2 with Way 1"}
 ORDER = ("cutter support", "x guide rail", "z guide rail", "worm gear", "reducer housing")
@@ -59,14 +62,39 @@ def summarise(results: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def record() -> Path:
-    """Run ``allocator reproduce`` into a temporary folder and save its summary."""
+def five_axis_example() -> dict[str, Any]:
+    """The README's worked five_axis allocation at one explicit pose, as data."""
+    import math
+
+    import allocator
+    from allocator import synthesis
+    from allocator.allocation import design
+
+    ex = FIVE_AXIS_EXAMPLE
+    machine = allocator.load_model("five_axis")
+    res = design.allocate(machine, target=ex["target"], radius=ex["radius"], stations=[ex["station"]],
+                          poses=[ex["pose"]], mc_samples=ex["mc_samples"], seed=ex["seed"], with_relaxation=False)
+    schemes = {n: {"cost": design.scheme_cost(machine, g),
+                   "probability": synthesis.probability(machine, n, station=ex["station"], pose=ex["pose"],
+                                                        radius=ex["radius"])}
+               for n, g in machine.schemes.items()}
+    return {**ex, "grades": res.grades, "cost": res.cost, "probability": res.probability, "optimal": res.optimal,
+            "assignments": math.prod(len(c.grade_values) for c in machine.components.values()),
+            "components": len(machine.components), "grades_per_component": sorted({len(c.grade_values) for c in
+                                                                                 machine.components.values()}),
+            "master_solves": res.allocation.iterations, "exact_time_s": res.exact_time_s,
+            "mc": {k: res.monte_carlo.to_dict()[k] for k in ("p", "ci", "samples", "seed")}, "schemes": schemes}
+
+
+def record() -> list[Path]:
+    """Run ``allocator reproduce`` and the five_axis example; save their summaries."""
     from allocator.report.reproduce import reproduce
 
     with tempfile.TemporaryDirectory() as tmp:
         results = reproduce(tmp, log=lambda m: None)
     REPRODUCE_RECORD.write_text(json.dumps(summarise(results), indent=2) + "\n", encoding="utf-8")
-    return REPRODUCE_RECORD
+    FIVE_AXIS_RECORD.write_text(json.dumps(five_axis_example(), indent=2) + "\n", encoding="utf-8")
+    return [REPRODUCE_RECORD, FIVE_AXIS_RECORD]
 
 
 def _g(grades: dict[str, int]) -> str:
@@ -118,6 +146,42 @@ def block_table1() -> str:
     return "\n".join(lines)
 
 
+def block_five_axis() -> str:
+    rec = json.loads(FIVE_AXIS_RECORD.read_text(encoding="utf-8"))
+    pose = rec["pose"]
+    g = rec["grades"]
+    sch = rec["schemes"]
+    def thousands(x: float) -> str:
+        return f"{x:,.0f}".replace(",", " ")
+
+    scheme_text = " and ".join(
+        f"`{n}` (cost {thousands(s['cost'])}) {'reaches only' if s['probability'] < rec['target'] else 'reaches'} "
+        f"P = {s['probability']:.3f}" for n, s in sch.items())
+    grades = ", ".join(f"{c} {v}" for c, v in g.items())
+    mc = rec["mc"]
+    n_grades = "/".join(str(k) for k in rec["grades_per_component"])
+    lines = [
+        f"With five variables a pose names all five. At the pose "
+        + ", ".join(f"{k} = {v:g}" for k, v in pose.items())
+        + f" (mm, degrees), for P(e_v ≤ {rec['radius']:g} mm) ≥ {rec['target']:g}:",
+        "",
+        "```bash",
+        f"allocator allocate five_axis --station {rec['station']} --pose "
+        + ",".join(f"{k}={v:g}" for k, v in pose.items())
+        + f" --target {rec['target']:g} --radius {rec['radius']:g}",
+        "```",
+        "",
+        f"the scheme {scheme_text}; the least-cost grades ({grades}) cost {thousands(rec['cost'])}"
+        + f", with P = {rec['probability']:.4f} ({_sci(mc['samples'], 1)}-sample Monte Carlo, seed {mc['seed']}: "
+        f"{_ci(mc)}), {'proven optimal' if rec['optimal'] else 'not proven optimal'} over the "
+        f"{_sci(rec['assignments'])} assignments of the file's grade ranges ({rec['components']} components, "
+        f"{n_grades} grades each; {rec['master_solves']} master solves, {rec['exact_time_s']:.1f} s of exact search). "
+        "The schemes are compared at this one pose; over the whole workspace both fall lower (`allocator allocate` "
+        "also prints each scheme at its own critical pose).",
+    ]
+    return "\n".join(lines)
+
+
 def block_performance_mc() -> str:
     b = _load("benchmark.json")
     mc = b["monte_carlo"]
@@ -159,6 +223,7 @@ def block_performance_allocation() -> str:
 
 BLOCKS: dict[str, Callable[[], str]] = {
     "table1": block_table1,
+    "five-axis-example": block_five_axis,
     "performance-mc": block_performance_mc,
     "performance-allocation": block_performance_allocation,
 }

@@ -71,3 +71,24 @@ def test_the_recorded_optimum_is_the_least_cost(shoe_last, record) -> None:
                              pose=best["critical"]["pose"], radius=record["radius"], seed=best["mc"]["seed"],
                              samples=best["mc"]["samples"])
     assert mc.p == best["mc"]["p"]
+
+
+def test_the_five_axis_example_record_is_what_the_code_computes() -> None:
+    import json
+
+    rec = json.loads((ROOT / "experiments" / "results" / "five_axis_example.json").read_text(encoding="utf-8"))
+    machine = allocator.load_model("five_axis")
+    got = design.allocate(machine, target=rec["target"], radius=rec["radius"], stations=[rec["station"]],
+                          poses=[rec["pose"]], mc_samples=0, with_relaxation=False)
+    assert got.optimal == rec["optimal"] is True
+    assert got.cost == pytest.approx(rec["cost"], rel=1e-12)
+    assert design.scheme_cost(machine, rec["grades"]) == pytest.approx(got.cost, rel=1e-12)
+    p = synthesis.probability(machine, rec["grades"], station=rec["station"], pose=rec["pose"], radius=rec["radius"])
+    assert p == pytest.approx(rec["probability"], abs=1e-9) and p >= rec["target"]
+    for name, s in rec["schemes"].items():
+        assert s["cost"] == pytest.approx(design.scheme_cost(machine, machine.schemes[name]), rel=1e-12)
+        assert s["probability"] == pytest.approx(synthesis.probability(
+            machine, name, station=rec["station"], pose=rec["pose"], radius=rec["radius"]), abs=1e-9)
+    mc = montecarlo.simulate(machine, rec["grades"], station=rec["station"], pose=rec["pose"], radius=rec["radius"],
+                             samples=rec["mc"]["samples"], seed=rec["mc"]["seed"])
+    assert mc.p == rec["mc"]["p"]
