@@ -33,6 +33,7 @@ import numpy as np
 
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
+from allocator.allocation.search import minimal_failing_points
 from allocator.allocation.solvers import Status, solver_chain
 from allocator.errors import InfeasibleError, SolverError
 from allocator.prob import necessary_variance_bound
@@ -149,36 +150,6 @@ class _Master:
 def _top_eigenvector(cov: np.ndarray) -> np.ndarray:
     _, vecs = np.linalg.eigh(cov)
     return vecs[:, -1]
-
-
-def _minimal_failing(
-    problem: AllocationProblem, indices: np.ndarray, order: list[int]
-) -> tuple[np.ndarray, float, int]:
-    """Tighten a failing point component by component while it still fails.
-
-    For component ``j`` all tighter grades are evaluated in one batch; since the
-    smallest probability is non-increasing in the grade index, the failing grades form a
-    trailing run and the point moves to the start of that run. One pass gives a point
-    whose every one-step tightening passes (later tightenings only raise P).
-
-    Returns the point, its smallest probability and the number of evaluations.
-    """
-    target = problem.target
-    g = indices.copy()
-    evals = 0
-    for j in order:
-        if g[j] == 0:
-            continue
-        cand = np.repeat(g[None, :], g[j], axis=0)
-        cand[:, j] = np.arange(g[j])
-        fails = problem.min_probability(cand) < target
-        evals += int(g[j])
-        # Start of the trailing run of failures (robust to rounding at the boundary).
-        k = int(g[j])
-        while k > 0 and fails[k - 1]:
-            k -= 1
-        g[j] = k
-    return g, float(problem.min_probability(g)), evals
 
 
 def _strengthening_orders(n_comp: int, most: int = 8) -> list[list[int]]:
@@ -323,7 +294,8 @@ def _solve(
         cov = problem.covariances(cand)
         failing_points = [(cand, p_min)]
         if strengthen:
-            failing_points = [_minimal_failing(problem, cand, order)[:2] for order in orders]
+            points, values = minimal_failing_points(problem, cand, [np.asarray(o) for o in orders])
+            failing_points = list(zip(points, values.tolist()))
         added = False
         for point, p_fail in failing_points:
             if pool.add_no_good(point, p_fail):

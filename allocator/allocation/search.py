@@ -244,12 +244,12 @@ class _HullRows:
         return self.weights[k], vecs
 
 
-def _minimal_failing(problem: AllocationProblem, point: np.ndarray,
-                     orders: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def minimal_failing_points(problem: AllocationProblem, point: np.ndarray,
+                           orders: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Minimal failing points below a failing ``point``, one per component order.
 
     Along each order, component by component, the component moves to the tightest grade
-    at which the point still fails (as in the cvxpy route); all orders advance together,
+    at which the point still fails; all orders advance together,
     so every step is one batched probability call instead of one per order.
 
     Returns the points ``(O, J)`` and their smallest group values ``(O,)``.
@@ -405,7 +405,7 @@ def search(
         if close():
             return 0
         added = 0
-        points, values = _minimal_failing(problem, cand, orders)
+        points, values = minimal_failing_points(problem, cand, orders)
         for point, value in zip(points, values):
             if pool.add_no_good(point, float(value), name_set):
                 master.add_no_good(point)
