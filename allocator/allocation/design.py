@@ -18,6 +18,7 @@ import numpy as np
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.allocation import AllocationProblem, AllocationResult, relax, solve
+from allocator.allocation import correlated
 from allocator.allocation.search import SearchPool
 from allocator.errors import AllocatorError
 from allocator.model.machine import Component, Machine
@@ -68,6 +69,7 @@ def build_problem(
     radius: float,
     grades: Mapping[str, Sequence[int]] | None = None,
     angle_limit: float | None = None,
+    correlation_bound: str | None = "upper",
 ) -> AllocationProblem:
     """The abstract allocation problem of ``machine`` at the given (station, pose) pairs.
 
@@ -83,6 +85,11 @@ def build_problem(
         the problem's radius), grouped with the position constraint of the same station and
         pose: the pair must hold jointly through the product ``P_pos · P_tilt``, a lower
         bound of the joint probability (Gaussian correlation inequality).
+    correlation_bound
+        How ``[[correlations]]`` enter (:mod:`allocator.allocation.correlated`): clusters
+        inside one component with one scale become independent modes (exact); the others
+        are bounded, ``"upper"`` (a surrogate whose optimum is feasible) or ``"lower"`` (a
+        cost bound). ``None`` ignores the correlations (the independent problem).
     """
     if not constraints:
         raise AllocatorError("allocation: no constraints; allowed: at least one (station, pose)")
@@ -118,6 +125,12 @@ def build_problem(
         jacs[i][:, cols] = model.jacobian(pose)
         if theta is not None:
             jacs[m + i][:, cols] = model.tilt_jacobian(pose) * (float(radius) / theta)
+    if correlation_bound is not None:
+        tabs = dict(zip(names, variances))
+        how = correlated.plan(machine, parameters, tabs, index)
+        if how.clusters:
+            parameters, tabs, jacs = correlated.apply(machine, how, parameters, tabs, jacs, correlation_bound)
+            variances = [tabs[c] for c in names]
     labels = [_label(st, pose) for st, pose in constraints]
     extra = {}
     if theta is not None:
@@ -150,6 +163,15 @@ class Design:
     """Limit on the tool-axis deviation (rad), or None for position alone."""
     joint_monte_carlo: orientation.JointEstimate | None = None
     """With an angle limit: P(e_v ≤ r and deviation ≤ θ) by Monte Carlo at the critical pose."""
+    correlations: dict = field(default_factory=lambda: {"exact": True, "reason": "no correlated parameters",
+                                                        "clusters": []})
+    """How ``[[correlations]]`` entered (:func:`correlation_plan`); with ``exact`` False the
+    design is verified feasible, ``lower_bound`` bounds the least cost."""
+
+    @property
+    def exact(self) -> bool:
+        """Whether the search was exact (False: correlations across components or scales)."""
+        return bool(self.correlations["exact"])
 
     @property
     def p_tilt(self) -> float | None:
@@ -191,7 +213,7 @@ class Design:
             "constraints": [{"station": s, "pose": p} for s, p in self.constraints],
             "pose_rounds": self.pose_rounds, "solve_time_s": self.solve_time_s, "exact_time_s": self.exact_time_s,
             "allocation": self.allocation.to_dict(), "relaxation": self.relaxation,
-            "comparisons": self.comparisons,
+            "comparisons": self.comparisons, "exact": self.exact, "correlations": self.correlations,
         } | ({} if self.angle_limit is None else {
             "angle_limit": self.angle_limit, "p_tilt": self.p_tilt, "joint_bound": self.joint_bound,
             "joint_monte_carlo": self.joint_monte_carlo.to_dict() if self.joint_monte_carlo else None,
@@ -282,6 +304,7 @@ def allocate(
         crit_ref = critical(reference, chosen)
         constraints = [(st, crit_ref.per_station[st]["pose"]) for st in chosen]
 
+    how = correlation_plan(machine, constraints, grades)
     rounds = 0
     exact_time = 0.0
     # Cuts carry over between pose rounds: the constraint set only grows.
@@ -293,6 +316,10 @@ def allocate(
         step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
         result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
         exact_time += result.solve_time_s
+        if not how.exact:
+            # The surrogate's optimum is feasible for the true P; loosen what it over-tightened.
+            result = _correlated_result(machine, constraints, result, radius=radius, target=target,
+                                        grades=grades, angle_limit=theta, lower_bound=False)
         if poses is not None:
             break  # a user's pose list defines the problem: no workspace search
         crit = critical(result.grades, chosen)
@@ -314,6 +341,9 @@ def allocate(
             crit = orientation.JointCriticalPose(
                 st, p, p_pos, radius, result.grades, {}, angle_limit=theta,
                 p_tilt=result.probabilities[TILT_PREFIX + names[i]], joint_bound=per_pose[i])
+    if not how.exact:
+        result = _correlated_result(machine, constraints, result, radius=radius, target=target, grades=grades,
+                                    angle_limit=theta, lower_bound=True, solver=solver, time_limit=time_limit)
     mc = joint_mc = None
     if mc_samples:
         mc = montecarlo.simulate(machine, result.grades, station=crit.station, pose=crit.pose,
@@ -326,7 +356,57 @@ def allocate(
         rel = relax(problem, discrete=result)
         relaxation = rel.to_dict() if hasattr(rel, "to_dict") else dict(rel.__dict__)
     return Design(result, constraints, crit, rounds, mc, relaxation, time.perf_counter() - start, exact_time,
-                  angle_limit=theta, joint_monte_carlo=joint_mc)
+                  angle_limit=theta, joint_monte_carlo=joint_mc,
+                  correlations=correlation_plan(machine, constraints, grades).to_dict())
+
+
+def correlation_plan(machine: Machine, constraints: Sequence[Constraint],
+                     grades: Mapping[str, Sequence[int]] | None = None) -> correlated.CorrelationPlan:
+    """How the correlations among the constraints' parameters enter the allocation (exact or not)."""
+    raw = build_problem(machine, constraints, target=0.5, radius=1.0, grades=grades, correlation_bound=None)
+    index = {p: i for i, p in enumerate(raw.parameters)}
+    return correlated.plan(machine, raw.parameters, dict(zip(raw.components, raw.variances)), index)
+
+
+def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surrogate: AllocationResult, *,
+                       radius: float, target: float, grades, angle_limit, lower_bound: bool,
+                       solver: str = "HIGHS", time_limit: float = 60.0) -> AllocationResult:
+    """A non-exact (correlated) design: improved from the surrogate's, checked on the true P.
+
+    With ``lower_bound`` the ``λ_min`` surrogate is solved too, for a bound on the least cost;
+    when the bound meets the cost the design is proven optimal after all.
+    """
+    from allocator.errors import InfeasibleError
+
+    raw = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
+                        angle_limit=angle_limit, correlation_bound=None)
+    evaluator = correlated.TrueEvaluator(machine, raw.parameters, raw.jacobians, radius, raw.groups)
+    cand = dict(zip(raw.components, raw.grades))
+    costing = lambda g: scheme_cost(machine, g)  # noqa: E731
+    enumerated = correlated.cheapest_by_enumeration(evaluator, cand, costing, target)
+    chosen = enumerated or correlated.improve(evaluator, surrogate.grades, cand, costing, target)
+    cost = scheme_cost(machine, chosen)
+    bound = cost if enumerated else float("nan")
+    if lower_bound and not enumerated:
+        low = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
+                            angle_limit=angle_limit, correlation_bound="lower")
+        try:
+            bound = solve(low, solver=solver, time_limit=time_limit).cost
+        except InfeasibleError:
+            bound = float("inf")  # cannot happen with a feasible design; kept honest
+    proven = bool(enumerated) or (lower_bound and bound >= cost - 1e-9 * max(1.0, abs(cost)))
+    probabilities = dict(zip(raw.constraint_names, map(float, evaluator.probabilities(chosen))))
+    return AllocationResult(
+        grades=chosen, cost=cost, probability=evaluator.value(chosen), probabilities=probabilities,
+        optimal=bool(proven),
+        iterations=surrogate.iterations, cuts=dict(surrogate.cuts), solve_time_s=surrogate.solve_time_s,
+        solver=surrogate.solver,
+        status=("optimal (enumerated on the correlated P)" if enumerated else
+                "optimal (bounds meet)" if proven else "feasible (correlated; not proven optimal)"),
+        target=target, radius=radius, lower_bound=bound,
+        gap=(cost - bound) / abs(cost) if np.isfinite(bound) and cost else float("nan"),
+        nodes=surrogate.nodes,
+    )
 
 
 def missing_cost_models(machine: Machine) -> list[str]:

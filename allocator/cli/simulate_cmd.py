@@ -34,11 +34,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples (default 10^6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--method", choices=METHODS, default="exact", help="exact | mc | paper (827 x 9) | qmc | all")
-    p.add_argument("--distribution", choices=("normal", "uniform"), default="normal",
-                   help="parameter distribution: normal with sigma = t/6 (default) or uniform over the band")
+    p.add_argument("--distribution", choices=("model", "normal", "uniform"), default="model",
+                   help="parameter distribution: each component's from the model file (default; sigma = t/6), "
+                        "normal with sigma = t/6 for all, or uniform over the band for all")
     add_angle_limit(p)
     add_output(p)
     p.set_defaults(func=run)
+
+
+def _sigma_rule(args: argparse.Namespace) -> str:
+    # Every model-file shape has the grade's sigma = t/6; only "uniform" forces the band.
+    return "uniform" if args.distribution == "uniform" else "normal"
 
 
 def where(machine, grades, args: argparse.Namespace) -> tuple[str, dict[str, float]]:
@@ -66,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         "model": machine.source, "grades": grades, "radius": args.radius, "distribution": args.distribution,
         "station": station, "pose": pose, "exact": exact,
         # Standard deviation of each parameter under the chosen distribution (mm / rad).
-        "sigma": {k: v ** 0.5 for k, v in variances(machine, grades, args.distribution).items()},
+        "sigma": {k: v ** 0.5 for k, v in variances(machine, grades, _sigma_rule(args)).items()},
     }
     lines = [
         f"grades: {', '.join(f'{k}={v}' for k, v in grades.items())}",
@@ -97,14 +103,14 @@ def run(args: argparse.Namespace) -> int:
 def _orientation(machine, grades, station, pose, theta, with_mc, args, data) -> list[str]:
     """``--angle-limit``: P_tilt, the correlation bound and (with Monte Carlo) the joint MC, at the same pose."""
     b = orientation.joint_bound(machine, grades, station=station, pose=pose, radius=args.radius, angle_limit=theta,
-                                distribution=args.distribution)
+                                distribution=_sigma_rule(args))
     data.update({"angle_limit": theta, "p_tilt": b["p_tilt"], "p_joint_bound": b["p_joint_bound"]})
     lines = [f"  tool-axis deviation <= {theta * 1e6:g} urad: exact first order P_tilt = {b['p_tilt']:.6f}; "
              f"joint bound P * P_tilt = {b['p_joint_bound']:.6f} (Gaussian correlation inequality)"]
     if with_mc:
         est = orientation.joint_monte_carlo(machine, grades, station=station, pose=pose, radius=args.radius,
                                             angle_limit=theta, samples=args.samples, seed=args.seed,
-                                            distribution=args.distribution)
+                                            distribution=_sigma_rule(args))
         data["p_joint_mc"] = est.p
         data["p_joint_mc_ci"] = list(est.ci)
         data["joint_mc"] = est.to_dict()

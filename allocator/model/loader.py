@@ -31,12 +31,15 @@ from .machine import (
     Station,
     Variable,
 )
+from .correlations import parse_correlations
+from .distributions import SHAPES
 from .validate import Reader
 
 NAME_RULE = re.compile(r"[A-Za-z0-9_]+")
 """Body names: they become parts of parameter names '<parent>-<child>.<slot>.<c>' and patterns."""
 
-TOP_KEYS = ("machine", "variables", "bodies", "stations", "components", "schemes", "budget", "calibration")
+TOP_KEYS = ("machine", "variables", "bodies", "stations", "components", "schemes", "budget", "calibration",
+            "correlations")
 
 
 def builtin_models() -> dict[str, Path]:
@@ -113,10 +116,12 @@ def machine_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Mac
     schemes = _schemes(top.table("schemes"), components)
     budget = _budget(top.table("budget"), probe, schemes)
     calibration = _calibration(top.table("calibration", default={}))
+    probe.components = components
+    correlations = parse_correlations(top, probe)
     return Machine(
         name=name, base=base, variables=variables, joints=joints, stations=stations,
         components=components, schemes=schemes, budget=budget, calibration=calibration,
-        description=description, source=source,
+        description=description, source=source, correlations=correlations,
     )
 
 
@@ -238,7 +243,7 @@ def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]
     out: dict[str, Component] = {}
     for cname, _ in section.items():
         c = section.table(cname)
-        c.only(("grades", "governs", "cost", "description"))
+        c.only(("grades", "governs", "cost", "distribution", "description"))
         grades_raw = c.raw("grades")
         if (
             not isinstance(grades_raw, list) or len(grades_raw) != 2
@@ -293,7 +298,7 @@ def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]
 
             cost = cost_model_from_dict(c.table("cost").data, where=f"{section.file}: {c.where('cost')}")
         out[cname] = Component(cname, (grades_raw[0], grades_raw[1]), tuple(rules), cost,
-                               c.string("description", ""))
+                               c.string("description", ""), c.string("distribution", "normal", choices=SHAPES))
     ungoverned = sorted(on_chains - set(owner))
     if ungoverned:
         raise ModelError(

@@ -125,6 +125,9 @@ class Component:
     cost: Any = None
     """The cost model (:class:`allocator.allocation.costs.CostModel`), or None."""
     description: str = ""
+    distribution: str = "normal"
+    """Shape of its parameters' errors, ``"normal" | "uniform" | "truncated_normal"``, all
+    with the grade's σ (see :mod:`allocator.model.distributions`)."""
 
     @property
     def parameters(self) -> tuple[str, ...]:
@@ -180,6 +183,7 @@ class Machine:
         calibration: Calibration,
         description: str = "",
         source: str = "<dict>",
+        correlations: tuple = (),
     ) -> None:
         self.name = name
         self.base = base
@@ -192,6 +196,8 @@ class Machine:
         self.calibration = calibration
         self.description = description
         self.source = source
+        self.correlations = tuple(correlations)
+        """``[[correlations]]`` groups (:class:`allocator.model.correlations.Correlation`)."""
 
     def __repr__(self) -> str:
         return (

@@ -4,6 +4,12 @@ With ``e ≈ J δ`` and independent ``δ_k`` of variance ``σ_k²``, ``e ~ N(0, 
 ``Σ = J diag(σ²) Jᵀ`` and ``P(e_v ≤ r)`` is a generalized chi-square probability
 (:func:`allocator.prob.ball_probability`). For the uniform model the same Σ is the
 exact covariance; the Gaussian probability is then an approximation (Monte Carlo is exact).
+
+With ``[[correlations]]`` in the model file the parameters have covariance ``D C D``
+(``D = diag(σ)``, ``C`` the correlation matrix, :mod:`allocator.model.correlations`) and
+``Σ = J D C D Jᵀ``. When no non-zero coefficient touches a station's parameters the
+diagonal formula is used unchanged, so ρ = 0 gives the independent numbers exactly.
+Per-component shapes (``distribution``) share the grade's σ, hence the same Σ.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from allocator.model.machine import Machine, Station
 from allocator.prob import ball_probability
 from allocator.model.tolerances import resolve_grades, variances
 from allocator.kinematics.errormodel import error_model
+from allocator.model.correlations import machine_correlation
 
 if TYPE_CHECKING:
     from allocator.analysis.designs import PointDesign
@@ -30,8 +37,29 @@ Grades = str | Mapping[str, int]
 
 
 def _variance_vector(machine: Machine, grades: Grades, parameters: Sequence[str], distribution: str) -> np.ndarray:
-    var = variances(machine, grades, distribution)
+    # "model" (per-component shapes) keeps the grade's σ for every shape.
+    var = variances(machine, grades, "normal" if distribution == "model" else distribution)
     return np.array([var[p] for p in parameters])
+
+
+def parameter_covariance(
+    machine: Machine, grades: Grades, parameters: Sequence[str], distribution: str = "normal",
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Variances ``(n,)`` of ``parameters`` and their correlation matrix (None: independent).
+
+    The covariance of the parameters is ``D C D`` with ``D = diag(sqrt(variances))``.
+    """
+    return _variance_vector(machine, grades, parameters, distribution), machine_correlation(machine, parameters)
+
+
+def _sandwich(jac: np.ndarray, var: np.ndarray, corr: np.ndarray | None) -> np.ndarray:
+    """``J diag(var) Jᵀ`` or ``J D C D Jᵀ`` for one Jacobian (r, n) or a stack (N, r, n)."""
+    if corr is None:
+        if jac.ndim == 2:
+            return (jac * var) @ jac.T
+        return np.einsum("nik,k,njk->nij", jac, var, jac)
+    scaled = jac * np.sqrt(var)
+    return scaled @ corr @ np.swapaxes(scaled, -1, -2)
 
 
 def covariance(
@@ -45,7 +73,7 @@ def covariance(
     """First-order covariance ``Σ = J diag(σ²) Jᵀ`` (mm²) of the error at one pose."""
     model = error_model(machine, station)
     jac = model.jacobian(pose)
-    return (jac * _variance_vector(machine, grades, model.parameters, distribution)) @ jac.T
+    return _sandwich(jac, *parameter_covariance(machine, grades, model.parameters, distribution))
 
 
 def _check_radius(radius: float) -> float:
@@ -134,9 +162,8 @@ def probabilities_on_poses(
 ) -> np.ndarray:
     """Exact P at many internal-unit poses (N, n_var) of one station, vectorised."""
     model = error_model(machine, station)
-    var = _variance_vector(machine, grades, model.parameters, distribution)
-    jac = model.jacobians(poses)
-    cov = np.einsum("nik,k,njk->nij", jac, var, jac)
+    var, corr = parameter_covariance(machine, grades, model.parameters, distribution)
+    cov = _sandwich(model.jacobians(poses), var, corr)
     return np.asarray(ball_probability(cov, radius))
 
 
@@ -183,11 +210,11 @@ def critical_pose(
     per_station: dict[str, dict] = {}
     for st in chosen:
         model = error_model(machine, st)
-        var = _variance_vector(machine, assignment, model.parameters, "normal")
+        var, corr = parameter_covariance(machine, assignment, model.parameters, "normal")
 
         def p_at(q: np.ndarray) -> float:
             jac = model.jacobian(np.clip(q, bounds[:, 0], bounds[:, 1]))
-            return float(ball_probability((jac * var) @ jac.T, radius))
+            return float(ball_probability(_sandwich(jac, var, corr), radius))
 
         values = probabilities_on_poses(machine, assignment, st, poses, radius)
         order = np.argsort(values)[:refine]

@@ -8,6 +8,16 @@ Methods:
   CDF; its interval is the spread of independent scramblings;
 * ``"paper"`` — the paper's procedure: 827 samples, repeated 9 times; every run and
   their mean are reported so Table 1 can be shown side by side.
+
+``distribution="model"`` (the default) takes each component's shape from the model file
+(:mod:`allocator.model.distributions`; all normal unless a component says otherwise);
+``"normal"`` or ``"uniform"`` forces one shape on every parameter (uniform over the band).
+When a station's parameters are correlated (``[[correlations]]``) or not all normal, the
+δ are made from the kernel's own standard-normal draws (``kernel.draw`` with unit scale,
+the same stream ``kernel.sample`` uses), multiplied by a factor ``L`` of the correlation
+matrix (``C = L Lᵀ``, from its eigen-decomposition so a singular ``C`` is fine), mapped to
+each parameter's σ and shape, and counted by ``kernel.count``. Otherwise ``kernel.sample``
+draws and counts in one pass, as before. Either way the same seed gives the same numbers.
 """
 
 from __future__ import annotations
@@ -25,10 +35,15 @@ from allocator.compiled import MonteCarloKernel, sobol_chunks
 from allocator.errors import AllocatorError
 from allocator.model.machine import Machine, Station
 from allocator.prob import wilson_interval
-from allocator.model.tolerances import resolve_grades, scales
+from allocator.model.tolerances import resolve_grades, scales, variances
 from allocator.kinematics.errormodel import error_model
+from allocator.model.correlations import machine_correlation
+from allocator.model.distributions import SHAPES, from_standard_normal
 
 METHODS = ("mc", "qmc", "paper")
+DISTRIBUTIONS = ("model", "normal", "uniform")
+DRAW_CHUNK = 1 << 16
+"""Samples per transformed draw chunk (memory only: the numbers do not depend on it)."""
 PAPER_SAMPLES = 827
 PAPER_RUNS = 9
 PROGRESS_BLOCK = 1 << 22
@@ -79,8 +94,62 @@ def kernel_for(machine: Machine, station: str | int | Station, pose: Mapping[str
 
 
 def _scale_vector(machine: Machine, grades, parameters, distribution: str) -> np.ndarray:
-    sc = scales(machine, grades, distribution)
+    sc = scales(machine, grades, "normal" if distribution == "model" else distribution)
     return np.array([sc[p] for p in parameters])
+
+
+@dataclass(frozen=True)
+class Transform:
+    """Standard-normal draws → correlated, shaped δ for one list of parameters.
+
+    ``None`` from :func:`transform_for` means the kernel's own draws are already right.
+    """
+
+    sigma: np.ndarray
+    shapes: tuple[str, ...]
+    factor: np.ndarray | None
+    """``L`` with ``C = L Lᵀ`` (None: independent)."""
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        if self.factor is not None:
+            z = z @ self.factor.T
+        return np.ascontiguousarray(from_standard_normal(z, self.sigma, self.shapes))
+
+
+def transform_for(machine: Machine, grades, parameters, distribution: str = "model") -> Transform | None:
+    """The draw transform of ``parameters`` under the model's correlations and shapes."""
+    if distribution not in DISTRIBUTIONS:
+        raise AllocatorError(f"distribution {distribution!r}; allowed: {', '.join(DISTRIBUTIONS)}")
+    assignment = resolve_grades(machine, grades)
+    owner = machine.governing_component
+    if distribution == "model":
+        shapes = tuple(machine.components[owner[p]].distribution for p in parameters)
+    else:
+        shapes = (distribution,) * len(parameters)
+    corr = machine_correlation(machine, parameters)
+    if corr is None and all(sh == "normal" for sh in shapes):
+        return None
+    if corr is None and distribution == "uniform":
+        return None  # the kernel's own uniform draws over the band
+    # σ is the grade's (t/6) for every model shape; the forced uniform keeps its band.
+    var = variances(machine, assignment, "uniform" if distribution == "uniform" else "normal")
+    factor = None
+    if corr is not None:
+        lam, vec = np.linalg.eigh(corr)
+        factor = vec * np.sqrt(np.clip(lam, 0.0, None))
+    return Transform(np.sqrt(np.array([var[p] for p in parameters])), shapes, factor)
+
+
+def _kernel_distribution(distribution: str) -> str:
+    return "uniform" if distribution == "uniform" else "normal"
+
+
+def _draws(kernel: MonteCarloKernel, tr: Transform, seed, stop: int):
+    """Transformed δ chunks of samples 0 … stop − 1 of the kernel's normal stream."""
+    ones = np.ones(kernel.n_params)
+    for a in range(0, stop, DRAW_CHUNK):
+        b = min(stop, a + DRAW_CHUNK)
+        yield tr(kernel.draw(ones, seed=seed, start=a, stop=b, distribution="normal"))
 
 
 def _progress(done: int, total: int, start: float) -> None:
@@ -103,7 +172,7 @@ def simulate(
     samples: int = 1_000_000,
     seed: int = 0,
     method: str = "mc",
-    distribution: str = "normal",
+    distribution: str = "model",
     progress: bool | None = None,
 ) -> MonteCarloEstimate:
     """Estimate ``P(e_v ≤ radius)`` by sampling the exact nonlinear error model.
@@ -123,7 +192,8 @@ def simulate(
     method
         ``"mc"``, ``"qmc"`` or ``"paper"``.
     distribution
-        ``"normal"`` (σ = t/6) or ``"uniform"`` (over the band).
+        ``"model"`` (each component's shape from the model file, σ = t/6), ``"normal"``
+        (σ = t/6 for all) or ``"uniform"`` (over the band, for all).
     progress
         Show a progress bar on stderr; default: for runs above ~4 million samples when
         stderr is a terminal.
@@ -138,6 +208,8 @@ def simulate(
     model = error_model(machine, station)
     kernel = kernel_for(machine, model.station, pose)
     scale = _scale_vector(machine, assignment, model.parameters, distribution)
+    tr = transform_for(machine, assignment, model.parameters, distribution)
+    kdist = _kernel_distribution(distribution)
     start = time.perf_counter()
     pose_out = {k: float(v) for k, v in pose.items()}
     common = dict(seed=int(seed), distribution=distribution, station=model.station.name, pose=pose_out, radius=radius)
@@ -145,7 +217,10 @@ def simulate(
     if method == "paper":
         runs = []
         for child in np.random.SeedSequence(int(seed)).spawn(PAPER_RUNS):
-            res = kernel.sample(scale, radius=radius, n_samples=PAPER_SAMPLES, seed=child, distribution=distribution)
+            if tr is None:
+                res = kernel.sample(scale, radius=radius, n_samples=PAPER_SAMPLES, seed=child, distribution=kdist)
+            else:
+                res = kernel.count(_draws(kernel, tr, child, PAPER_SAMPLES), radius=radius)
             runs.append(res.n_within / PAPER_SAMPLES)
         hits = int(round(sum(runs) * PAPER_SAMPLES))
         n = PAPER_SAMPLES * PAPER_RUNS
@@ -162,7 +237,10 @@ def simulate(
         per = max(1, int(samples) // reps)
         fractions = []
         for rep, child in enumerate(np.random.SeedSequence(int(seed)).spawn(reps)):
-            chunks = sobol_chunks(scale, per, seed=child, distribution=distribution)
+            if tr is None:
+                chunks = sobol_chunks(scale, per, seed=child, distribution=kdist)
+            else:
+                chunks = map(tr, sobol_chunks(np.ones(len(scale)), per, seed=child, distribution="normal"))
             res = kernel.count(chunks, radius=radius)
             fractions.append(res.n_within / res.n_samples)
             if show:
@@ -180,7 +258,10 @@ def simulate(
     children = np.random.SeedSequence(int(seed)).spawn(-(-total // PROGRESS_BLOCK))
     for child in children:
         m = min(PROGRESS_BLOCK, total - done)
-        hits += kernel.sample(scale, radius=radius, n_samples=m, seed=child, distribution=distribution).n_within
+        if tr is None:
+            hits += kernel.sample(scale, radius=radius, n_samples=m, seed=child, distribution=kdist).n_within
+        else:
+            hits += kernel.count(_draws(kernel, tr, child, m), radius=radius).n_within
         done += m
         if show:
             _progress(done, total, start)
@@ -197,7 +278,7 @@ def sample_errors(
     pose: Mapping[str, float],
     samples: int,
     seed: int = 0,
-    distribution: str = "normal",
+    distribution: str = "model",
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Draws of every error parameter and the resulting e_v (for the paper's Figs. 7–8).
 
@@ -210,7 +291,11 @@ def sample_errors(
     model = error_model(machine, station)
     kernel = kernel_for(machine, model.station, pose)
     scale = _scale_vector(machine, assignment, model.parameters, distribution)
-    delta = kernel.draw(scale, seed=int(seed), stop=int(samples), distribution=distribution)
+    tr = transform_for(machine, assignment, model.parameters, distribution)
+    if tr is None:
+        delta = kernel.draw(scale, seed=int(seed), stop=int(samples), distribution=_kernel_distribution(distribution))
+    else:
+        delta = np.concatenate(list(_draws(kernel, tr, int(seed), int(samples))) or [np.empty((0, len(scale)))])
     res = kernel.count(delta, radius=1.0, return_values=True)
     return {p: delta[:, i] for i, p in enumerate(model.parameters)}, np.asarray(res.values)
 
