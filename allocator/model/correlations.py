@@ -71,8 +71,9 @@ def parse_correlations(top: Reader, machine: "Machine") -> tuple[Correlation, ..
     for g in top.tables("correlations"):
         g.only(("parameters", "components", "coefficient", "description"))
         if g.has("parameters") == g.has("components"):
-            raise g.fail("", "both 'parameters' and 'components'" if g.has("parameters") else "neither 'parameters' nor 'components'",
-                         "exactly one of parameters = [names or patterns] or components = [names]")
+            raise ModelError(g.file, g.key, "both 'parameters' and 'components'" if g.has("parameters")
+                             else "neither 'parameters' nor 'components'",
+                             "exactly one of parameters = [names or patterns] or components = [names]")
         names: list[str] = []
         if g.has("parameters"):
             for pat in g.strings("parameters"):
@@ -92,8 +93,8 @@ def parse_correlations(top: Reader, machine: "Machine") -> tuple[Correlation, ..
             for b in names[i + 1:]:
                 pair = (a, b) if a < b else (b, a)
                 if pair in pair_owner:
-                    raise g.fail("", f"the pair {pair[0]!r}, {pair[1]!r} also set by {pair_owner[pair]}",
-                                 "each pair of parameters in at most one group")
+                    raise ModelError(g.file, g.key, f"the pair {pair[0]!r}, {pair[1]!r} also set by {pair_owner[pair]}",
+                                     "each pair of parameters in at most one group")
                 pair_owner[pair] = g.key
         own = Correlation(tuple(names), float(rho), g.key, g.string("description", ""))
         lam = float(np.linalg.eigvalsh(_group_matrix(own)).min())
@@ -108,9 +109,8 @@ def parse_correlations(top: Reader, machine: "Machine") -> tuple[Correlation, ..
         lam = float(np.linalg.eigvalsh(correlation_matrix(out, params)).min())
         if lam < -PSD_TOLERANCE:
             keys = ", ".join(grp.key for grp in cluster)
-            raise ModelError(top.file, keys, f"a joint correlation matrix that is not positive semi-definite "
-                             f"(smallest eigenvalue {lam:.6g})", "groups whose coefficients together give a positive "
-                             "semi-definite correlation matrix")
+            raise ModelError(top.file, keys, f"smallest eigenvalue {lam:.6g} of their joint correlation matrix",
+                             "groups whose coefficients together give a positive semi-definite correlation matrix")
     return out
 
 

@@ -199,3 +199,44 @@ def sensitivity_analysis(
         "  top parameters: " + ", ".join(f"{p} {v:.1f}%" for p, v in contrib.ranking(top)),
     ]
     return Section(data, "\n".join(lines), figs)
+
+
+def distribution_comparison(
+    machine: Machine,
+    grades: str | Mapping[str, int],
+    *,
+    station: str,
+    pose: Mapping[str, float],
+    radius: float,
+    samples: int = 200_000,
+    seed: int = 0,
+) -> Section:
+    """First-order exact P against Monte Carlo for each error shape (what the Gaussian costs).
+
+    Every shape has the grade's σ, so the exact P (which sees only the covariance) is one
+    number; Monte Carlo, on the nonlinear chain, is run with every component normal,
+    uniform and truncated normal, and with the model file's own choice.
+    """
+    from allocator import synthesis
+    from allocator.model.distributions import SHAPES
+    from allocator.synthesis import montecarlo
+
+    exact = synthesis.probability(machine, grades, station=station, pose=pose, radius=radius)
+    own = {c.name: c.distribution for c in machine.components.values()}
+    rows: dict[str, dict[str, Any]] = {}
+    for label, shape in [*((s, s) for s in SHAPES), ("model file", None)]:
+        est = montecarlo.simulate(machine, grades, station=station, pose=pose, radius=radius, samples=samples,
+                                  seed=seed, shape=shape)
+        rows[label] = {"exact": exact, "monte_carlo": est.p, "ci": list(est.ci), "samples": est.samples,
+                       "difference": est.p - exact}
+    data = {"station": station, "pose": dict(pose), "radius": radius, "seed": seed, "components": own,
+            "correlated": bool(machine.correlations), "rows": rows}
+    lines = [f"first-order exact P against Monte Carlo by error shape (station {station} at {_fmt_pose(pose)}, "
+             f"r = {radius:g} mm; every shape with the grade's sigma = t/6, so the exact P is one number)",
+             "  | shape | exact P | Monte Carlo P (95 % interval) | MC - exact |",
+             "  |---|---|---|---|"]
+    for label, r in rows.items():
+        lines.append(f"  | {label} | {r['exact']:.4f} | {r['monte_carlo']:.4f} [{r['ci'][0]:.4f}, {r['ci'][1]:.4f}] "
+                     f"| {r['difference']:+.4f} |")
+    lines.append("  model file shapes: " + ", ".join(f"{c}: {d}" for c, d in own.items()))
+    return Section(data, "\n".join(lines))

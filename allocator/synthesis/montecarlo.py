@@ -116,13 +116,23 @@ class Transform:
         return np.ascontiguousarray(from_standard_normal(z, self.sigma, self.shapes))
 
 
-def transform_for(machine: Machine, grades, parameters, distribution: str = "model") -> Transform | None:
-    """The draw transform of ``parameters`` under the model's correlations and shapes."""
+def transform_for(machine: Machine, grades, parameters, distribution: str = "model",
+                  shape: str | None = None) -> Transform | None:
+    """The draw transform of ``parameters`` under the model's correlations and shapes.
+
+    ``shape`` (with ``distribution="model"``) gives every component that shape instead of
+    its own, with the same σ: the what-if of the report's distribution comparison.
+    """
     if distribution not in DISTRIBUTIONS:
         raise AllocatorError(f"distribution {distribution!r}; allowed: {', '.join(DISTRIBUTIONS)}")
+    if shape is not None and (shape not in SHAPES or distribution != "model"):
+        raise AllocatorError(f"shape {shape!r} with distribution {distribution!r}; allowed: one of "
+                             f"{', '.join(SHAPES)} with distribution 'model'")
     assignment = resolve_grades(machine, grades)
     owner = machine.governing_component
-    if distribution == "model":
+    if shape is not None:
+        shapes = (shape,) * len(parameters)
+    elif distribution == "model":
         shapes = tuple(machine.components[owner[p]].distribution for p in parameters)
     else:
         shapes = (distribution,) * len(parameters)
@@ -174,6 +184,7 @@ def simulate(
     method: str = "mc",
     distribution: str = "model",
     progress: bool | None = None,
+    shape: str | None = None,
 ) -> MonteCarloEstimate:
     """Estimate ``P(e_v ≤ radius)`` by sampling the exact nonlinear error model.
 
@@ -197,6 +208,9 @@ def simulate(
     progress
         Show a progress bar on stderr; default: for runs above ~4 million samples when
         stderr is a terminal.
+    shape
+        With ``distribution="model"``: give every component this shape
+        (:data:`allocator.model.distributions.SHAPES`) with its grade's σ, instead of its own.
     """
     if method not in METHODS:
         raise AllocatorError(f"method {method!r}; allowed: {', '.join(METHODS)}")
@@ -208,11 +222,11 @@ def simulate(
     model = error_model(machine, station)
     kernel = kernel_for(machine, model.station, pose)
     scale = _scale_vector(machine, assignment, model.parameters, distribution)
-    tr = transform_for(machine, assignment, model.parameters, distribution)
+    tr = transform_for(machine, assignment, model.parameters, distribution, shape)
     kdist = _kernel_distribution(distribution)
     start = time.perf_counter()
     pose_out = {k: float(v) for k, v in pose.items()}
-    common = dict(seed=int(seed), distribution=distribution, station=model.station.name, pose=pose_out, radius=radius)
+    common = dict(seed=int(seed), distribution=distribution if shape is None else shape, station=model.station.name, pose=pose_out, radius=radius)
 
     if method == "paper":
         runs = []

@@ -1,0 +1,350 @@
+"""Correlated error parameters: ``[[correlations]]`` in the model file, the exact P, Monte Carlo, allocation.
+
+Oracles: covariances assembled pair by pair from the groups as written in the test (not
+from the library's correlation matrix), the independent sphere integral of test_synthesis,
+large correlated Monte Carlo on the nonlinear chain with a Wilson interval, sample
+correlations of the drawn errors, and brute-force enumeration of every grade assignment on
+the correlated first-order P.
+"""
+
+from __future__ import annotations
+
+import copy
+import fnmatch
+import itertools
+from typing import Any, Mapping
+
+import numpy as np
+import pytest
+
+from allocator import synthesis
+from allocator.allocation import correlated
+from allocator.allocation.design import allocate, scheme_cost
+from allocator.cli import main
+from allocator.errors import ModelError
+from allocator.kinematics.errormodel import error_model
+from allocator.model import Machine, machine_from_dict
+from allocator.model.tolerances import sigmas
+from allocator.prob import ball_probability, wilson_interval
+from allocator.synthesis import montecarlo
+
+from .test_synthesis import sphere_cdf
+
+ALL6 = ["ex", "ey", "ez", "ax", "ay", "az"]
+
+# A small XY stage under a fixed head, written here: 5 x 5 x 5 grade assignments.
+XY: dict[str, Any] = {
+    "machine": {"name": "xy stage test machine", "base": "bed"},
+    "variables": {"x": {"kind": "length", "range": [-100, 100]}, "y": {"kind": "length", "range": [-80, 80]}},
+    "bodies": {
+        "xs": {"parent": "bed", "joint": "prismatic", "axis": [1, 0, 0], "variable": "x", "errors": {"mot": ALL6}},
+        "ys": {"parent": "xs", "joint": "prismatic", "axis": [0, 1, 0], "variable": "y",
+               "translation": [0, 0, 50], "errors": {"mot": ALL6}},
+        "head": {"parent": "bed", "joint": "fixed", "translation": [0, 0, 300],
+                 "errors": {"pos": ["ex", "ey", "ez", "ax", "ay"]}},
+    },
+    "stations": [{"name": "spot", "part": "ys", "tool": "head", "tool_point": [0, 0, -200]}],
+    "components": {
+        name: {"grades": [3, 7], "cost": {"model": "reciprocal", "a": a, "b": 10 * a}, "governs": [
+            {"parameters": [f"{joint}.e*"], "table": table, "size": size},
+            {"parameters": [f"{joint}.a*"], "table": "gbt1184_B3", "size": 200.0, "span": 150.0}]}
+        for name, joint, table, size, a in [("x rail", "bed-xs.mot", "gbt1184_B1", 400.0, 100.0),
+                                             ("y rail", "xs-ys.mot", "gbt1184_B1", 300.0, 120.0),
+                                             ("head", "bed-head.pos", "gbt1184_B4", 80.0, 90.0)]
+    },
+    "schemes": {"nominal": {"x rail": 5, "y rail": 5, "head": 5}},
+    "budget": {"scheme": "nominal", "fraction": 1.0},
+}
+XY_POSE = {"x": 80.0, "y": -60.0}
+SHOE_POSE = {"z": 350.0, "x": -150.0, "c": 30.0}
+
+
+def xy(groups: list[dict] | None = None, **edits: Any) -> Machine:
+    data = copy.deepcopy(XY)
+    if groups is not None:
+        data["correlations"] = groups
+    data.update(edits)
+    return machine_from_dict(data, source="xy_test.toml")
+
+
+def shoe(shoe_last_dict: dict, groups: list[dict]) -> Machine:
+    data = copy.deepcopy(shoe_last_dict)
+    data["correlations"] = groups
+    return machine_from_dict(data, source="shoe_last_corr.toml")
+
+
+def hand_correlation(machine: Machine, groups: list[dict], parameters: list[str]) -> np.ndarray:
+    """ρ of every pair, from the groups as the test wrote them (patterns or components)."""
+    c = np.eye(len(parameters))
+    for g in groups:
+        if "components" in g:
+            members = {p for comp in g["components"] for p in machine.components[comp].parameters}
+        else:
+            members = {p for p in parameters if any(fnmatch.fnmatchcase(p, pat) for pat in g["parameters"])}
+        for i, a in enumerate(parameters):
+            for j, b in enumerate(parameters):
+                if i != j and a in members and b in members:
+                    c[i, j] = g["coefficient"]
+    return c
+
+
+def hand_covariance(machine: Machine, groups: list[dict], grades, station, pose) -> np.ndarray:
+    """Σ = Σ_k Σ_l ρ_kl σ_k σ_l J_k J_lᵀ, pair by pair."""
+    model = error_model(machine, station)
+    jac = model.jacobian(pose)
+    params = list(model.parameters)
+    sd = sigmas(machine, grades)
+    rho = hand_correlation(machine, groups, params)
+    cov = np.zeros((3, 3))
+    for k, a in enumerate(params):
+        for m, b in enumerate(params):
+            if rho[k, m]:
+                cov += rho[k, m] * sd[a] * sd[b] * np.outer(jac[:, k], jac[:, m])
+    return cov
+
+
+# -- loading and validation --------------------------------------------------------------
+
+def test_groups_load_by_pattern_and_by_component(shoe_last_dict: dict) -> None:
+    m = shoe(shoe_last_dict, [{"parameters": ["a1-a2.pos.a?"], "coefficient": 0.5},
+                              {"components": ["worm gear"], "coefficient": -0.1, "description": "one hob"}])
+    a, b = m.correlations
+    assert a.parameters == ("a1-a2.pos.ax", "a1-a2.pos.ay", "a1-a2.pos.az") and a.coefficient == 0.5
+    assert set(b.parameters) == set(m.components["worm gear"].parameters) and b.key == "correlations[1]"
+
+
+BAD = [
+    ("no match", [{"parameters": ["nope.*"], "coefficient": 0.5}], "correlations[0].parameters", "nope.*"),
+    ("rho > 1", [{"parameters": ["a1-a2.pos.a?"], "coefficient": 1.5}], "correlations[0].coefficient", "<= 1"),
+    ("rho < -1", [{"parameters": ["a1-a2.pos.a?"], "coefficient": -2}], "correlations[0].coefficient", ">= -1"),
+    ("both keys", [{"parameters": ["a1-a2.pos.a?"], "components": ["worm gear"], "coefficient": 0.1}],
+     "correlations[0]", "exactly one"),
+    ("one parameter", [{"parameters": ["a1-a2.pos.ax"], "coefficient": 0.1}], "correlations[0].parameters",
+     "at least two"),
+    ("unknown component", [{"components": ["spindle"], "coefficient": 0.1}], "correlations[0].components", "spindle"),
+    ("unknown key", [{"parameters": ["a1-a2.pos.a?"], "coefficient": 0.1, "rho": 1}], "correlations[0].rho", "unknown"),
+    ("pair twice", [{"parameters": ["a1-a2.pos.a?"], "coefficient": 0.1},
+                    {"parameters": ["a1-a2.pos.ax", "a1-a2.pos.ay"], "coefficient": 0.2}], "correlations[1]",
+     "correlations[0]"),
+    # Three parameters at ρ = -0.9: smallest eigenvalue 1 + 2ρ = -0.8.
+    ("not PSD", [{"parameters": ["a1-a2.pos.a?"], "coefficient": -0.9}], "correlations[0].coefficient", "-0.8"),
+    # Each pair is PSD alone; together (1, -1, 1) gives 3 - 5.4 < 0.
+    ("joint not PSD", [{"parameters": ["a1-a2.pos.ax", "a1-a2.pos.ay"], "coefficient": 0.9},
+                       {"parameters": ["a1-a2.pos.ay", "a1-a2.pos.az"], "coefficient": 0.9},
+                       {"parameters": ["a1-a2.pos.ax", "a1-a2.pos.az"], "coefficient": -0.9}],
+     "correlations[0], correlations[1], correlations[2]", "smallest eigenvalue -0.8 "),
+]
+
+
+@pytest.mark.parametrize("case,groups,key,words", BAD, ids=[b[0] for b in BAD])
+def test_bad_correlations_are_one_line(shoe_last_dict: dict, case: str, groups, key: str, words: str) -> None:
+    with pytest.raises(ModelError) as info:
+        shoe(shoe_last_dict, groups)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith("shoe_last_corr.toml: " + key + ":"), msg
+    assert words in msg, msg
+
+
+def test_joint_eigenvalue_in_the_message_is_the_true_one() -> None:
+    c = np.array([[1, 0.9, -0.9], [0.9, 1, 0.9], [-0.9, 0.9, 1]])
+    assert round(float(np.linalg.eigvalsh(c).min()), 6) == -0.8
+
+
+def test_check_command_exits_2_on_a_non_psd_group(tmp_path, capsys) -> None:
+    from allocator.model import builtin_models
+
+    text = builtin_models()["shoe_last"].read_text(encoding="utf-8")
+    path = tmp_path / "bad_corr.toml"
+    path.write_text(text + '\n[[correlations]]\nparameters = ["o-b1.mot.e?"]\ncoefficient = -0.75\n', encoding="utf-8")
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err
+    assert str(path) in lines[0] and "correlations[0]" in lines[0] and "-0.5" in lines[0]
+
+
+# -- exact probability -------------------------------------------------------------------
+
+GROUPS_SHOE = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": 0.8},
+               {"parameters": ["o-b1.pos.a?"], "coefficient": -0.6}]
+GROUPS_XY = [{"parameters": ["bed-xs.mot.a?"], "coefficient": 0.7},
+             {"parameters": ["bed-xs.mot.az", "xs-ys.mot.az"], "coefficient": -0.5}]
+
+
+def test_covariance_matches_the_pairwise_sum(shoe_last_dict: dict) -> None:
+    m = shoe(shoe_last_dict, GROUPS_SHOE)
+    want = hand_covariance(m, GROUPS_SHOE, m.schemes["primary"], "1", SHOE_POSE)
+    got = synthesis.covariance(m, "primary", station="1", pose=SHOE_POSE)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-18)
+    mx = xy(GROUPS_XY)
+    want = hand_covariance(mx, GROUPS_XY, mx.schemes["nominal"], "spot", XY_POSE)
+    np.testing.assert_allclose(synthesis.covariance(mx, "nominal", station="spot", pose=XY_POSE), want,
+                               rtol=1e-12, atol=1e-18)
+    p = synthesis.probability(m, "primary", station="1", pose=SHOE_POSE)
+    oracle = sphere_cdf(np.linalg.eigvalsh(hand_covariance(m, GROUPS_SHOE, m.schemes["primary"], "1", SHOE_POSE)),
+                        0.05 ** 2)
+    assert abs(p - oracle) < 1e-7
+
+
+def test_vectorised_poses_and_critical_search_use_the_correlations(shoe_last_dict: dict) -> None:
+    m = shoe(shoe_last_dict, GROUPS_SHOE)
+    poses = np.array([m.pose_vector(SHOE_POSE), m.pose_vector({"z": 100.0, "x": 20.0, "c": 200.0})])
+    many = synthesis.probabilities_on_poses(m, "primary", "1", poses, 0.05)
+    one = [synthesis.probability(m, "primary", station="1", pose=m.pose_mapping(q)) for q in poses]
+    np.testing.assert_allclose(many, one, rtol=1e-12)
+    crit = synthesis.critical_pose(m, "primary", stations=["1"])
+    assert abs(crit.probability - synthesis.probability(m, "primary", station="1", pose=crit.pose)) < 1e-12
+
+
+def test_zero_coefficient_is_the_independent_model_exactly(shoe_last_dict: dict, shoe_last: Machine) -> None:
+    zero = shoe(shoe_last_dict, [{**g, "coefficient": 0.0} for g in GROUPS_SHOE])
+    for st in ("1", "4"):
+        assert np.array_equal(synthesis.covariance(zero, "primary", station=st, pose=SHOE_POSE),
+                              synthesis.covariance(shoe_last, "primary", station=st, pose=SHOE_POSE))
+    a = montecarlo.simulate(zero, "primary", station="1", pose=SHOE_POSE, samples=50_000, seed=5)
+    b = montecarlo.simulate(shoe_last, "primary", station="1", pose=SHOE_POSE, samples=50_000, seed=5)
+    assert a.hits == b.hits
+    da = allocate(zero, mc_samples=0, with_relaxation=False)
+    db = allocate(shoe_last, mc_samples=0, with_relaxation=False)
+    assert da.grades == db.grades and da.probability == db.probability and da.exact
+
+
+# -- Monte Carlo -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("which", ["shoe_last", "xy"])
+def test_correlated_monte_carlo_agrees_with_correlated_exact(shoe_last_dict: dict, shoe_last: Machine,
+                                                             which: str) -> None:
+    if which == "shoe_last":
+        m, plain, grades, st, pose = shoe(shoe_last_dict, GROUPS_SHOE), shoe_last, "primary", "1", SHOE_POSE
+    else:
+        m, plain, grades, st, pose = xy(GROUPS_XY), xy(), "nominal", "spot", XY_POSE
+    radius = 0.05 if which == "shoe_last" else float(np.sqrt(np.trace(
+        synthesis.covariance(m, grades, station=st, pose=pose))))
+    exact = synthesis.probability(m, grades, station=st, pose=pose, radius=radius)
+    independent = synthesis.probability(plain, grades, station=st, pose=pose, radius=radius)
+    n = 400_000
+    est = montecarlo.simulate(m, grades, station=st, pose=pose, radius=radius, samples=n, seed=11)
+    lo, hi = wilson_interval(est.hits, n, confidence=0.999)
+    assert lo <= exact <= hi, (exact, lo, hi)
+    # The test can fail: the correlations move P well outside the interval.
+    assert not lo <= independent <= hi, (independent, lo, hi)
+    again = montecarlo.simulate(m, grades, station=st, pose=pose, radius=radius, samples=n, seed=11)
+    assert again.hits == est.hits
+
+
+def test_drawn_errors_have_the_group_correlation(shoe_last_dict: dict) -> None:
+    m = shoe(shoe_last_dict, GROUPS_SHOE)
+    n = 200_000
+    deltas, _ = montecarlo.sample_errors(m, "primary", station="1", pose=SHOE_POSE, samples=n, seed=3)
+    sd = sigmas(m, "primary")
+    names = list(deltas)
+    rho = hand_correlation(m, GROUPS_SHOE, names)
+    x = np.stack([deltas[p] for p in names], axis=1)
+    sample = np.corrcoef(x, rowvar=False)
+    assert np.abs(sample - rho).max() < 5 / np.sqrt(n)
+    np.testing.assert_allclose(x.std(axis=0), [sd[p] for p in names], rtol=5 / np.sqrt(n))
+
+
+# -- allocation --------------------------------------------------------------------------
+
+def brute_force_correlated(machine: Machine, groups: list[dict], constraints, target: float,
+                           radius: float) -> tuple[float, dict[str, int]]:
+    """Least cost over every assignment of the correlated P at the constraint poses."""
+    names = list(machine.components)
+    ranges = [machine.components[c].grade_values for c in names]
+    jacs, rhos, params = [], [], []
+    for st, pose in constraints:
+        model = error_model(machine, st)
+        jacs.append(model.jacobian(pose))
+        params.append(list(model.parameters))
+        rhos.append(hand_correlation(machine, groups, list(model.parameters)))
+    # σ of every parameter per component and grade (each parameter has one component).
+    first = {c: r[0] for c, r in zip(names, ranges)}
+    tables = []
+    for c, r in zip(names, ranges):
+        own = set(machine.components[c].parameters)
+        tables.append([{p: v for p, v in sigmas(machine, {**first, c: g}).items() if p in own} for g in r])
+    combos = list(itertools.product(*[range(len(r)) for r in ranges]))
+    idx = np.array(combos)
+    ok = np.ones(len(combos), dtype=bool)
+    for jac, rho, ps in zip(jacs, rhos, params):
+        d = np.zeros((len(combos), len(ps)))
+        for j, tab in enumerate(tables):
+            per_grade = np.array([[t.get(p, 0.0) for p in ps] for t in tab])
+            d += per_grade[idx[:, j]]
+        scaled = jac[None] * d[:, None, :]
+        cov = scaled @ rho @ np.swapaxes(scaled, 1, 2)
+        ok &= np.asarray(ball_probability(cov, radius)) >= target
+    best = (np.inf, None)
+    for combo in idx[ok]:
+        grades = {c: r[k] for c, r, k in zip(names, ranges, combo)}
+        cost = scheme_cost(machine, grades)
+        if cost < best[0] - 1e-9:
+            best = (cost, grades)
+    return best
+
+
+WITHIN_SHOE = [{"parameters": ["a1-a2.pos.a?"], "coefficient": 0.7}]
+
+
+def test_within_component_allocation_is_exact_and_matches_brute_force(shoe_last_dict: dict,
+                                                                        shoe_last: Machine) -> None:
+    m = shoe(shoe_last_dict, WITHIN_SHOE)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+    assert d.exact and d.optimal and d.correlations["clusters"][0]["exact"]
+    cost, grades = brute_force_correlated(m, WITHIN_SHOE, d.constraints, 0.667, 0.05)
+    assert d.grades == grades and abs(d.cost - cost) < 1e-9
+    # The modes carry the correlation: P differs from the independent one at the same grades.
+    st, pose = d.constraints[0]
+    assert abs(synthesis.probability(m, d.grades, station=st, pose=pose)
+               - synthesis.probability(shoe_last, d.grades, station=st, pose=pose)) > 1e-3
+
+
+def test_within_component_allocation_on_the_test_machine(tmp_path) -> None:
+    groups = [{"parameters": ["bed-xs.mot.a?"], "coefficient": 0.9}]
+    m = xy(groups)
+    radius = 0.02
+    d = allocate(m, target=0.9, radius=radius, mc_samples=0, with_relaxation=False)
+    assert d.exact
+    assert brute_force_correlated(m, groups, d.constraints, 0.9, radius)[1] == d.grades
+
+
+def test_across_components_is_not_exact_but_enumerated_to_the_optimum(shoe_last_dict: dict) -> None:
+    groups = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": -0.8}]
+    m = shoe(shoe_last_dict, groups)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+    assert not d.exact and "'x guide rail'" in d.correlations["reason"] and "'z guide rail'" in d.correlations["reason"]
+    cost, grades = brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)
+    assert d.grades == grades and abs(d.cost - cost) < 1e-9 and d.optimal
+    assert d.to_dict()["exact"] is False
+
+
+def test_across_components_without_enumeration_is_feasible_and_bounded(shoe_last_dict: dict, monkeypatch) -> None:
+    monkeypatch.setattr(correlated, "ENUMERATION_LIMIT", 0)
+    groups = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": 0.8}]
+    m = shoe(shoe_last_dict, groups)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+    assert not d.exact
+    best, _ = brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)
+    lb = d.allocation.lower_bound
+    assert lb <= best + 1e-9 <= d.cost + 2e-9
+    # Verified feasible on the true correlated P at every constraint and at its critical pose.
+    for st, pose in d.constraints:
+        cov = hand_covariance(m, groups, d.grades, st, pose)
+        assert float(ball_probability(cov, 0.05)) >= 0.667 - 1e-12
+    assert d.probability >= 0.667 - 1e-12
+    if d.cost > lb + 1e-6:
+        assert not d.optimal and "not proven" in d.allocation.status
+
+
+def test_one_component_with_two_scales_is_not_exact() -> None:
+    # ey (straightness table) and az (parallelism table over a span) scale differently
+    # between grades; the plan must say so whenever the ratios differ.
+    m = xy([{"parameters": ["bed-xs.mot.ey", "bed-xs.mot.az"], "coefficient": 0.9}])
+    bands = [sigmas(m, {"x rail": g, "y rail": 5, "head": 5}) for g in range(3, 8)]
+    ratios = [b["bed-xs.mot.ey"] / b["bed-xs.mot.az"] for b in bands]
+    assert np.ptp(ratios) > 1e-3 * ratios[0]
+    d = allocate(m, target=0.9, radius=0.02, mc_samples=0, with_relaxation=False)
+    assert not d.exact and "scale differently" in d.correlations["reason"] and "'x rail'" in d.correlations["reason"]
+    groups = [{"parameters": ["bed-xs.mot.ey", "bed-xs.mot.az"], "coefficient": 0.9}]
+    assert brute_force_correlated(m, groups, d.constraints, 0.9, 0.02)[1] == d.grades
