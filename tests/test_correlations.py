@@ -348,3 +348,33 @@ def test_one_component_with_two_scales_is_not_exact() -> None:
     assert not d.exact and "scale differently" in d.correlations["reason"] and "'x rail'" in d.correlations["reason"]
     groups = [{"parameters": ["bed-xs.mot.ey", "bed-xs.mot.az"], "coefficient": 0.9}]
     assert brute_force_correlated(m, groups, d.constraints, 0.9, 0.02)[1] == d.grades
+
+
+@pytest.mark.parametrize("name", ["vmc_3axis", "five_axis"])
+def test_builtin_models_take_correlations(name: str) -> None:
+    from .conftest import parsed_model
+
+    data = parsed_model(name)
+    comps = list(data["components"])[:2]
+    groups = [{"components": comps, "coefficient": 0.6}]
+    data["correlations"] = groups
+    m = machine_from_dict(data, source=f"{name}_corr.toml")
+    plain = machine_from_dict(parsed_model(name), source=f"{name}.toml")
+    grades = next(iter(m.schemes))
+    crit = synthesis.critical_pose(m, grades)
+    want = hand_covariance(m, groups, m.schemes[grades], crit.station, crit.pose)
+    np.testing.assert_allclose(synthesis.covariance(m, grades, station=crit.station, pose=crit.pose), want,
+                               rtol=1e-12, atol=1e-18)
+    radius = float(np.sqrt(np.trace(want)))
+    exact = synthesis.probability(m, grades, station=crit.station, pose=crit.pose, radius=radius)
+    n = 200_000
+    est = montecarlo.simulate(m, grades, station=crit.station, pose=crit.pose, radius=radius, samples=n, seed=4)
+    lo, hi = wilson_interval(est.hits, n, confidence=0.999)
+    assert lo <= exact <= hi, (exact, lo, hi)
+    independent = synthesis.probability(plain, grades, station=crit.station, pose=crit.pose, radius=radius)
+    assert abs(independent - exact) > 1e-4
+    if name == "vmc_3axis":
+        # 7^4 assignments: the non-exact route enumerates them; so does the oracle.
+        d = allocate(m, mc_samples=0, with_relaxation=False)
+        assert not d.exact and d.optimal
+        assert brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)[1] == d.grades
