@@ -378,3 +378,22 @@ def test_builtin_models_take_correlations(name: str) -> None:
         d = allocate(m, mc_samples=0, with_relaxation=False)
         assert not d.exact and d.optimal
         assert brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)[1] == d.grades
+
+
+def test_tilt_covariance_and_angle_limited_allocation_use_the_correlations(shoe_last_dict: dict) -> None:
+    from allocator.synthesis import orientation
+
+    groups = [{"parameters": ["a2-t1.pos.a?"], "coefficient": 0.8}]
+    m = shoe(shoe_last_dict, groups)
+    model = error_model(m, "1")
+    tilt = model.tilt_jacobian(SHOE_POSE)
+    params = list(model.parameters)
+    sd = sigmas(m, "primary")
+    rho = hand_correlation(m, groups, params)
+    d = np.array([sd[p] for p in params])
+    want = sum(rho[k, l] * d[k] * d[l] * np.outer(tilt[:, k], tilt[:, l])
+               for k in range(len(params)) for l in range(len(params)) if rho[k, l])
+    got = orientation.tilt_covariance(m, "primary", station="1", pose=SHOE_POSE)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-24)
+    res = allocate(m, angle_limit=250e-6, mc_samples=0, with_relaxation=False)
+    assert res.exact and res.joint_bound >= 0.667 - 1e-9

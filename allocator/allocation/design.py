@@ -275,6 +275,15 @@ def allocate(
     workspace of the chosen stations (unless ``poses`` is given); if the target fails
     there, that pose joins the constraints and the problem is solved again. The result is
     optimal for the final constraint set, which holds the critical pose of the result.
+
+    With ``[[correlations]]`` (:mod:`allocator.allocation.correlated`) the search stays
+    exact when every correlated cluster lies inside one component and scales with one
+    factor between its grades (``design.exact``). Otherwise P need not be monotone in a
+    grade: ``design.exact`` is False with the reason in ``design.correlations``; each round
+    then enumerates the assignments on the correlated P in cost order when there are few
+    enough (proven optimal for the constraint set), else takes the ``λ_max`` surrogate's
+    optimum (feasible) and loosens it greedily, and the result carries the ``λ_min``
+    surrogate's cost bound: a verified feasible design, ``optimal`` only if bound and cost meet.
     """
     start = time.perf_counter()
     theta = None if angle_limit is None else check_angle_limit(angle_limit)

@@ -28,7 +28,8 @@ from allocator.model.machine import Machine, Station
 from allocator.model.tolerances import resolve_grades, scales
 from allocator.prob import ball_probability, wilson_interval
 from allocator.synthesis.exact import (
-    DEFAULT_RADIUS, CriticalPose, Grades, _check_radius, _grid, _variance_vector, probabilities_on_poses,
+    DEFAULT_RADIUS, CriticalPose, Grades, _check_radius, _grid, _sandwich, parameter_covariance,
+    probabilities_on_poses,
 )
 
 
@@ -52,7 +53,7 @@ def tilt_covariance(
     """First-order covariance ``Σ_t = T diag(σ²) Tᵀ`` (rad², part frame) of the tool-axis tilt."""
     model = error_model(machine, station)
     tilt = model.tilt_jacobian(pose)
-    return (tilt * _variance_vector(machine, grades, model.parameters, distribution)) @ tilt.T
+    return _sandwich(tilt, *parameter_covariance(machine, grades, model.parameters, distribution))
 
 
 def tilt_probability(
@@ -93,9 +94,8 @@ def tilt_probabilities_on_poses(
     """Exact first-order P(deviation ≤ θ) at many internal-unit poses (N, n_var), vectorised."""
     theta = check_angle_limit(angle_limit)
     model = error_model(machine, station)
-    var = _variance_vector(machine, grades, model.parameters, distribution)
     tilt = model.tilt_jacobians(poses)
-    cov = np.einsum("nik,k,njk->nij", tilt, var, tilt)
+    cov = _sandwich(tilt, *parameter_covariance(machine, grades, model.parameters, distribution))
     return np.asarray(ball_probability(cov, theta), dtype=float).reshape(len(tilt))
 
 
@@ -278,13 +278,13 @@ def joint_critical_pose(
     per_station: dict[str, dict] = {}
     for st in chosen:
         model = error_model(machine, st)
-        var = _variance_vector(machine, assignment, model.parameters, "normal")
+        var, corr = parameter_covariance(machine, assignment, model.parameters, "normal")
 
         def parts(q: np.ndarray) -> tuple[float, float]:
             q = np.clip(q, bounds[:, 0], bounds[:, 1])
             jac, tilt = model.jacobian(q), model.tilt_jacobian(q)
-            return (float(ball_probability((jac * var) @ jac.T, radius)),
-                    float(ball_probability((tilt * var) @ tilt.T, theta)))
+            return (float(ball_probability(_sandwich(jac, var, corr), radius)),
+                    float(ball_probability(_sandwich(tilt, var, corr), theta)))
 
         p_pos = probabilities_on_poses(machine, assignment, st, poses, radius)
         p_tilt = tilt_probabilities_on_poses(machine, assignment, st, poses, theta)
