@@ -397,3 +397,26 @@ def test_tilt_covariance_and_angle_limited_allocation_use_the_correlations(shoe_
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-24)
     res = allocate(m, angle_limit=250e-6, mc_samples=0, with_relaxation=False)
     assert res.exact and res.joint_bound >= 0.667 - 1e-9
+
+
+def test_allocate_command_reports_the_exactness(tmp_path, capsys) -> None:
+    import json
+
+    from allocator.model import builtin_models
+
+    text = builtin_models()["shoe_last"].read_text(encoding="utf-8")
+    path = tmp_path / "corr.toml"
+    path.write_text(text + '\n[[correlations]]\nparameters = ["a1-a2.pos.az", "o-a1.pos.az"]\ncoefficient = 0.8\n',
+                    encoding="utf-8")
+    assert main(["allocate", str(path), "--samples", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "not exact" in out and "'x guide rail'" in out
+    assert main(["allocate", str(path), "--samples", "0", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["exact"] is False and data["correlations"]["clusters"][0]["exact"] is False
+    m = machine_from_dict(__import__("tomllib").loads(path.read_text(encoding="utf-8")), source=str(path))
+    st, pose = data["constraints"][0]["station"], data["constraints"][0]["pose"]
+    assert data["grades"] == brute_force_correlated(
+        m, [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": 0.8}],
+        [(c["station"], c["pose"]) for c in data["constraints"]], 0.667, 0.05)[1]
+    assert st and pose

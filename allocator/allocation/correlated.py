@@ -33,6 +33,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from allocator.errors import AllocatorError
 from allocator.model.correlations import clusters_of, machine_correlation
 from allocator.model.machine import Machine
 from allocator.prob import ball_probability
@@ -124,7 +125,7 @@ def apply(machine: Machine, the_plan: CorrelationPlan, parameters: tuple[str, ..
     ``λ_max`` (``bound="upper"``: a feasible surrogate) or ``λ_min`` (``"lower"``: a cost bound).
     """
     if bound not in ("upper", "lower"):
-        raise ValueError(bound)
+        raise AllocatorError(f"correlation bound: found {bound!r}; allowed: 'upper' or 'lower'")
     index = {p: i for i, p in enumerate(parameters)}
     tables = {c: t.copy() for c, t in tables.items()}
     drop: list[int] = []

@@ -115,6 +115,9 @@ def run_allocate(args: argparse.Namespace) -> int:
     ]
     if theta is not None:
         lines.append(f"  P_tilt {res.p_tilt:.4f}, joint bound P * P_tilt {res.joint_bound:.4f} at that pose")
+    if not res.exact:
+        lines.append(f"  correlated errors: the monotone search is not exact here ({res.correlations['reason']}); "
+                     "the design is verified feasible on the correlated P")
     if res.monte_carlo:
         mc = res.monte_carlo
         lines.append(f"  Monte Carlo (nonlinear, {mc.samples:,d} samples, seed {mc.seed}): P {mc.p:.4f} "
