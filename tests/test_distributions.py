@@ -175,3 +175,24 @@ def test_report_section_compares_exact_and_monte_carlo_per_shape() -> None:
     assert lo - 0.005 <= exact <= hi + 0.005  # first order and normal: agree up to the chain's nonlinearity
     # Uniform errors with the same σ put less mass near the centre than the Gaussian at r = RMS.
     assert rows["uniform"]["monte_carlo"] != rows["normal"]["monte_carlo"]
+
+
+def test_check_command_lists_shapes_and_correlations(tmp_path, capsys) -> None:
+    import json
+
+    from allocator.cli import main
+    from allocator.model import builtin_models
+
+    text = builtin_models()["shoe_last"].read_text(encoding="utf-8")
+    text = text.replace('[components."worm gear"]\n', '[components."worm gear"]\ndistribution = "truncated_normal"\n', 1)
+    path = tmp_path / "shaped.toml"
+    path.write_text(text + '\n[[correlations]]\ncomponents = ["worm gear"]\ncoefficient = 0.25\n', encoding="utf-8")
+    assert main(["check", str(path), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["components"]["worm gear"]["distribution"] == "truncated_normal"
+    assert "distribution" not in data["components"]["x guide rail"]
+    assert data["correlations"][0]["coefficient"] == 0.25
+    assert sorted(data["correlations"][0]["parameters"]) == sorted(f"o-b{i}.mot.az" for i in range(1, 7))
+    assert main(["check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "worm gear: grades 3..10, 6 parameters, truncated_normal" in out and "rho = 0.25" in out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from allocator.model import correlations
 from allocator.model.tolerances import tolerance_bands
 from allocator.kinematics.errormodel import error_model
 from .common import add_model, add_output, emit, load
@@ -49,6 +50,12 @@ def run(args: argparse.Namespace) -> int:
     data = summary(machine)
     for name in machine.schemes:
         tolerance_bands(machine, name)  # every scheme resolves to tolerances
+    # Only models that use them carry the new keys: the summary of other models is unchanged.
+    for c in machine.components.values():
+        if c.distribution != "normal":
+            data["components"][c.name]["distribution"] = c.distribution
+    if machine.correlations:
+        data["correlations"] = correlations.to_dict(machine.correlations)
     lines = [
         f"{machine.name}  ({machine.source})",
         f"  base {machine.base}; {len(machine.joints)} joints; variables "
@@ -56,7 +63,10 @@ def run(args: argparse.Namespace) -> int:
         f"  {len(machine.stations)} stations, {len(machine.parameters)} error parameters"
         + "".join(f"\n    station {k}: {v['part']} <- {v['tool']}, {v['parameters']} parameters" for k, v in data["stations"].items()),
         f"  {len(machine.components)} components:"
-        + "".join(f"\n    {c.name}: grades {c.grades[0]}..{c.grades[1]}, {len(c.parameters)} parameters" for c in machine.components.values()),
+        + "".join(f"\n    {c.name}: grades {c.grades[0]}..{c.grades[1]}, {len(c.parameters)} parameters"
+                  + ("" if c.distribution == "normal" else f", {c.distribution}") for c in machine.components.values()),
+        *(f"  correlation {g.key}: rho = {g.coefficient:g} over {len(g.parameters)} parameters ({', '.join(g.parameters[:3])}"
+          + (", ...)" if len(g.parameters) > 3 else ")") for g in machine.correlations),
         "  schemes: " + "; ".join(f"{k} ({', '.join(f'{c}={g}' for c, g in v.items())})" for k, v in machine.schemes.items()),
         "ok",
     ]
