@@ -27,6 +27,7 @@ import importlib
 import importlib.abc
 import importlib.util
 import sys
+import types
 
 # Modules that once lived at the package root keep their public names
 # (``allocator.montecarlo``, ``from allocator import workspace``, …). They are imported on
@@ -73,6 +74,38 @@ def __getattr__(name: str):
         globals()[name] = module
         return module
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class _LazyModule(types.ModuleType):
+    """A stand-in for a heavy module that imports it on first attribute access."""
+
+    def __getattr__(self, attr: str):
+        module = importlib.import_module(self.__name__)
+        # Later look-ups skip this method: the attribute is cached on the stand-in.
+        value = getattr(module, attr)
+        setattr(self, attr, value)
+        return value
+
+
+def _lazy_module(name: str) -> types.ModuleType:
+    """``cp = _lazy_module("cvxpy")`` in place of ``import cvxpy as cp``.
+
+    cvxpy, scipy.stats, scipy.optimize and matplotlib together cost about a second to import;
+    most commands (``allocator check``, a single probability) never touch them, so the import
+    waits until a function first uses the module.
+    """
+    return sys.modules.get(name) or _LazyModule(name)
+
+
+def _lazy_function(module: str, name: str):
+    """``minimize = _lazy_function("scipy.optimize", "minimize")`` for a name imported from a heavy module."""
+
+    def call(*args, **kwargs):
+        return getattr(importlib.import_module(module), name)(*args, **kwargs)
+
+    call.__name__ = call.__qualname__ = name
+    call.__doc__ = f"Calls :func:`{module}.{name}`, imported on first use."
+    return call
 
 
 from .allocation.design import allocate  # noqa: E402

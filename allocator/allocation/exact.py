@@ -28,7 +28,9 @@ import time
 from dataclasses import dataclass, field
 from types import ModuleType
 
-import cvxpy as cp
+from allocator import _lazy_module
+
+cp = _lazy_module("cvxpy")
 import numpy as np
 
 from allocator.allocation.problem import AllocationProblem

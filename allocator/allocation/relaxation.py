@@ -29,7 +29,9 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
-import cvxpy as cp
+from allocator import _lazy_module
+
+cp = _lazy_module("cvxpy")
 import numpy as np
 
 from allocator.allocation.problem import AllocationProblem

@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
+from allocator import _lazy_function
+
+minimize = _lazy_function("scipy.optimize", "minimize")
 
 from allocator.analysis import designs
 from allocator.analysis.designs import PointDesign, is_full_circle

@@ -15,7 +15,10 @@ from __future__ import annotations
 import math
 import numbers
 
-from scipy import special, stats
+from allocator import _lazy_module
+
+special = _lazy_module("scipy.special")
+stats = _lazy_module("scipy.stats")
 
 from allocator.errors import AllocatorError
 from allocator.prob._checks import positive_scalar, probability

@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import special
+from allocator import _lazy_module
+
+special = _lazy_module("scipy.special")
 
 from allocator.errors import AllocatorError
 from allocator.prob._checks import finite_array, first_bad, show

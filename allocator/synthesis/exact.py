@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
+from allocator import _lazy_function
+
+minimize = _lazy_function("scipy.optimize", "minimize")
 
 from allocator.errors import AllocatorError
 from allocator.model.machine import Machine, Station

@@ -19,7 +19,9 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
-from scipy import stats
+from allocator import _lazy_module
+
+stats = _lazy_module("scipy.stats")
 
 from allocator.compiled import MonteCarloKernel, sobol_chunks
 from allocator.errors import AllocatorError

@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
+from allocator import _lazy_function
+
+minimize = _lazy_function("scipy.optimize", "minimize")
 
 from allocator.errors import AllocatorError
 from allocator.kinematics.errormodel import error_model

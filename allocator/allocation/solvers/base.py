@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import enum
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import cvxpy as cp
-import cvxpy.settings as cps
+if TYPE_CHECKING:  # cvxpy costs ~0.8 s to import; the adapters import it when they solve
+    import cvxpy as cp
 
 __all__ = ["Status", "SolverAdapter", "CVXPY_STATUS"]
 
@@ -23,16 +23,18 @@ class Status(enum.Enum):
 # cvxpy's own statuses after its solver interface has translated the native one;
 # adapters refine this where the native meaning is known (e.g. SCIPY's "inaccurate"
 # only happens at an iteration or time limit).
+# The keys are the values of cvxpy's status constants (cp.OPTIMAL, …, written out so that this
+# module does not import cvxpy; tests/test_startup.py checks them against cvxpy).
 CVXPY_STATUS: dict[str, Status] = {
-    cp.OPTIMAL: Status.OPTIMAL,
-    cp.INFEASIBLE: Status.INFEASIBLE,
-    cp.INFEASIBLE_INACCURATE: Status.INFEASIBLE,
-    cp.USER_LIMIT: Status.TIME_LIMIT,
-    cp.OPTIMAL_INACCURATE: Status.ERROR,
-    cp.UNBOUNDED: Status.ERROR,
-    cp.UNBOUNDED_INACCURATE: Status.ERROR,
-    cps.INFEASIBLE_OR_UNBOUNDED: Status.ERROR,
-    cp.SOLVER_ERROR: Status.ERROR,
+    "optimal": Status.OPTIMAL,
+    "infeasible": Status.INFEASIBLE,
+    "infeasible_inaccurate": Status.INFEASIBLE,
+    "user_limit": Status.TIME_LIMIT,
+    "optimal_inaccurate": Status.ERROR,
+    "unbounded": Status.ERROR,
+    "unbounded_inaccurate": Status.ERROR,
+    "infeasible_or_unbounded": Status.ERROR,
+    "solver_error": Status.ERROR,
 }
 
 

@@ -7,7 +7,9 @@ import os
 import sys
 import warnings
 
-import cvxpy as cp
+from allocator import _lazy_module
+
+cp = _lazy_module("cvxpy")
 
 from allocator.allocation.solvers.base import CVXPY_STATUS, Status
 

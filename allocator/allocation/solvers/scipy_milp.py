@@ -6,7 +6,9 @@ import functools
 import time
 import warnings
 
-import cvxpy as cp
+from allocator import _lazy_module
+
+cp = _lazy_module("cvxpy")
 
 from allocator.allocation.solvers.base import CVXPY_STATUS, Status
 
@@ -24,7 +26,7 @@ STATUS_MAP: dict[int, Status] = {
 
 # cvxpy reports milp status 1 as OPTIMAL_INACCURATE (or SOLVER_ERROR without an
 # incumbent); either way the solve was cut short, not proven optimal.
-_FROM_CVXPY = dict(CVXPY_STATUS, **{cp.OPTIMAL_INACCURATE: Status.TIME_LIMIT})
+_FROM_CVXPY = dict(CVXPY_STATUS, **{"optimal_inaccurate": Status.TIME_LIMIT})
 
 
 @functools.lru_cache(maxsize=1)
