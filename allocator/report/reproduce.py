@@ -4,6 +4,7 @@ the figures into one folder; every file is written atomically."""
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,56 @@ SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
 def _pose(p: dict[str, float]) -> str:
     return ", ".join(f"{k} = {v:.4g}" for k, v in p.items())
+
+
+def _grades(g: dict[str, int]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in g.items())
+
+
+_CUT_NAMES = {"hull": "hull", "no_good": "no-good", "initial": "initial", "lazy": "lazy", "cover": "cover"}
+
+
+def _cuts_text(cuts: Any) -> str:
+    """``{'hull': 1, 'no_good': 9}`` → ``10 cuts (1 hull, 9 no-good)``: prose, not Python text."""
+    if not isinstance(cuts, dict):
+        return f"{cuts} cuts"
+    parts = [f"{n} {_CUT_NAMES.get(k, k.replace('_', '-'))}" for k, n in cuts.items() if n]
+    return f"{sum(cuts.values())} cuts" + (f" ({', '.join(parts)})" if parts else "")
+
+
+def _paper_label(label: str) -> tuple[frozenset[str], str] | None:
+    """The paper's sensitivity label, e.g. ``t1a2y`` → ({t1, a2}, y): two bodies and an axis."""
+    m = re.fullmatch(r"([a-z]\d*)([a-z]\d*)([xyz])", label)
+    return (frozenset(m.group(1, 2)), m.group(3)) if m else None
+
+
+def _matches(label: str, parameter: str, kind: str) -> bool:
+    """Whether the model's parameter is the paper's ``label`` (same joint, same axis, same kind)."""
+    parsed = _paper_label(label)
+    if parsed is None or "." not in parameter:
+        return False
+    bodies, axis = parsed
+    joint, _, name = parameter.partition(".")
+    return frozenset(joint.split("-")) == bodies and name.endswith(("e" if kind == "linear" else "a") + axis)
+
+
+def _ranking_finding(claim: str, labels: list[str], values: dict[str, float], kind: str) -> tuple[str, str, str]:
+    """Paper's largest sensitivities against the model's: which of the paper's are among the model's top ones."""
+    ranked = [p for p, _ in sorted(values.items(), key=lambda kv: -abs(kv[1]))]
+    top = ranked[:3]
+    found, missing = [], []
+    for label in labels:
+        rank = next((i + 1 for i, p in enumerate(ranked) if _matches(label, p, kind)), None)
+        (found if rank is not None and rank <= len(top) else missing).append((label, rank))
+    if not missing:
+        verdict = "reproduced"
+    elif not found:
+        verdict = "not reproduced"
+    else:
+        verdict = f"partly: {len(found)} of {len(labels)} among the model's top {len(top)}"
+    if missing:
+        verdict += "; " + ", ".join(f"{lab} is rank {r}" if r else f"{lab} has no counterpart" for lab, r in missing)
+    return claim, ", ".join(top), verdict
 
 
 def table1(machine: Machine, *, pose_station: str, pose: dict, radius: float, seed: int, mc_samples: int) -> dict[str, Any]:
@@ -98,11 +149,6 @@ def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> l
     mp = ws["max_pose"]
     largest = ws["stations"]["largest_station"]
     diff = ws["stations"]["first_minus_last_mm"]
-    def top(values: dict) -> list[str]:
-        return [p for p, _ in sorted(values.items(), key=lambda kv: -abs(kv[1]))][:3]
-
-    lin_top = top(sens["workspace"]["linear_mm_per_mm"])
-    ang_top = top(sens["workspace"]["angular_mm_per_rad"])
     zvar = next((v for v in mp["pose"] if v == "z"), None)
     out = [
         ("max-error chain is chain 1", f"station {mp['station']}", "reproduced" if mp["station"] == "1" else "not reproduced"),
@@ -110,10 +156,15 @@ def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> l
         ("max at the top of z", f"z = {mp['pose'].get('z', float('nan')):.1f} mm" if zvar else "n/a",
          "reproduced" if zvar and mp["pose"]["z"] >= 349.9 else "not reproduced"),
         ("max at part angle 198°", f"c = {mp['pose'].get('c', float('nan')):.1f}°", "not reproduced (phase set by unpublished signs)"),
-        ("station 1 − station 6: 0.0665 / 0.0216 / 0.070 mm", " / ".join(f"{diff[c]:.4f}" for c in "xyz") + " mm",
-         "sign reproduced, sizes not (mirror-symmetric row)"),
-        ("linear sensitivities t1a2y, a2a1y, b1oy largest", ", ".join(lin_top), "partly (see notes)"),
-        ("angular sensitivities a2a1z, a1oy largest", ", ".join(ang_top), "partly (see notes)"),
+        ("station 1 − station 6, difference of the largest magnitudes of e_x / e_y / e_z over the workspace: "
+         + " / ".join(f"{paper.STATION_DIFFERENCE_MM[c]:.4f}" for c in "xyz") + " mm",
+         " / ".join(f"{diff[c]:.4f}" for c in "xyz") + " mm",
+         ("sign reproduced (station 1 larger), sizes not: the model's six stations are mirror-symmetric"
+          if all(diff[c] > 0 for c in "xyz") else "not reproduced")),
+        _ranking_finding(f"linear sensitivities {', '.join(paper.LINEAR_TOP)} largest", paper.LINEAR_TOP,
+                         sens["workspace"]["linear_mm_per_mm"], "linear"),
+        _ranking_finding(f"angular sensitivities {', '.join(paper.ANGULAR_TOP)} largest", paper.ANGULAR_TOP,
+                         sens["workspace"]["angular_mm_per_rad"], "angular"),
     ]
     if orient is not None and orient.get("orientation_sweep", {}).get("unit") == "deg":
         out.insert(4, _fig3b_finding(orient))
@@ -122,6 +173,50 @@ def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> l
         out.append(("Way 1 = 0.6592 < 0.667 (fails)", f"{w1:.4f}", "reproduced" if w1 < paper.TARGET else "not reproduced"))
         out.append(("Way 2 = 0.7021 ≥ 0.667 (meets)", f"{w2:.4f}", "reproduced" if w2 >= paper.TARGET else "not reproduced"))
     return out
+
+
+FIG78_SAMPLES = 100_000
+"""Monte Carlo draws behind Figs. 7 and 8."""
+
+
+def seeds_used(seed: int, schemes: list[str]) -> dict[str, Any]:
+    """Every seed of a reproduce run, by what it drives (the README states the same ones)."""
+    return {
+        "table1_procedure": {n: seed + i for i, n in enumerate(schemes)},
+        "table1_monte_carlo": {n: seed + 100 + i for i, n in enumerate(schemes)},
+        "figures_7_8": seed,
+        "optimum_monte_carlo": seed,
+        "robust_monte_carlo": seed + 1,
+        "machine_yield": seed,
+    }
+
+
+def _pose_units(machine: Machine, pose: dict[str, float]) -> str:
+    return ", ".join(f"{k} = {v:.4g} {machine.variables[k].unit}" for k, v in pose.items())
+
+
+def sampling_figures(machine: Machine, crit, *, radius: float, seed: int, fig_dir: Path,
+                     samples: int = FIG78_SAMPLES) -> dict[str, str]:
+    """Figs. 7 and 8: Monte Carlo draws of the primary scheme at its critical pose.
+
+    Fig. 7 shows the six parameters with the largest shares of E‖e‖² there (the paper
+    shows a few parameters without saying why; these are the ones that matter most).
+    """
+    from allocator.analysis import sensitivity
+
+    deltas, ev = montecarlo.sample_errors(machine, "primary", station=crit.station, pose=crit.pose,
+                                          samples=samples, seed=seed)
+    contrib = sensitivity.variance_contributions(machine, crit.station, crit.pose, "primary")
+    pick = [p for p, _ in contrib.ranking(None) if p in deltas][:6]
+    where = f"scheme primary, station {crit.station}, critical pose {_pose_units(machine, crit.pose)}"
+    fig7 = figures.histogram_parameters(
+        {p: deltas[p] for p in pick}, fig_dir / "fig7_parameter_samples.png",
+        title=f"Fig. 7: {samples:,d} Monte Carlo draws (seed {seed}) of the six error parameters with the "
+              f"largest shares of E‖e‖² there; {where}")
+    fig8 = figures.histogram_volumetric(
+        ev, radius, fig_dir / "fig8_volumetric_samples.png",
+        title=f"Fig. 8: $e_v$ of the same {samples:,d} draws (seed {seed}), nonlinear chain; {where}")
+    return {"fig7_parameters": str(fig7), "fig8_volumetric": str(fig8)}
 
 
 def reproduce(
@@ -166,12 +261,9 @@ def reproduce(
     results["critical_pose"] = crit.to_dict()
     rows = table1(machine, pose_station=crit.station, pose=crit.pose, radius=radius, seed=seed, mc_samples=mc_samples)
     results["table1"] = rows
-    deltas, ev = montecarlo.sample_errors(machine, "primary", station=crit.station, pose=crit.pose,
-                                          samples=100_000, seed=seed)
-    pick = [p for p in deltas if p.endswith((".ey", ".az"))][:6]
     figs = dict(ws.figures, **orient.figures, **sens.figures)
-    figs["fig7_parameters"] = str(figures.histogram_parameters({p: deltas[p] for p in pick}, fig_dir / "fig7_parameter_samples.png"))
-    figs["fig8_volumetric"] = str(figures.histogram_volumetric(ev, radius, fig_dir / "fig8_volumetric_samples.png"))
+    figs.update(sampling_figures(machine, crit, radius=radius, seed=seed, fig_dir=fig_dir))
+    results["seeds"] = seeds_used(seed, list(rows))
     for name, r in rows.items():
         log(f"  {name:16s} exact {r['exact']:.4f}   paper's procedure {r['procedure']['p']:.4f}   "
             f"MC {r['monte_carlo']['p']:.4f}   paper {r['paper'] if r['paper'] is not None else '—'}")
@@ -186,13 +278,15 @@ def reproduce(
     front = pareto_front(problem, targets)
     scheme_points = {n: {"cost": r["cost"], "probability": synthesis.probability(
         machine, n, station=best.critical.station, pose=best.critical.pose, radius=radius)} for n, r in rows.items()}
-    figs["pareto"] = str(pareto_figure(front, scheme_points, fig_dir / "pareto.png", radius=radius))
+    figs["pareto"] = str(pareto_figure(front, scheme_points, fig_dir / "pareto.png", radius=radius, target=target,
+                                       optimum=(best.probability, best.cost)))
     results["allocation"] = {
         "paper_setting": best.to_dict(), "robust_all_stations": robust.to_dict(),
         "robust_machine_yield": yield_mc, "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
     }
-    log(f"  optimum {best.grades} cost {best.cost:.1f} P {best.probability:.4f} (optimal: {best.optimal})")
-    log(f"  robust  {robust.grades} cost {robust.cost:.1f} P {robust.probability:.4f}")
+    log(f"  optimum {_grades(best.grades)}: cost {best.cost:.1f}, P {best.probability:.4f}"
+        f" ({'proven optimal' if best.optimal else 'not proven optimal'})")
+    log(f"  robust  {_grades(robust.grades)}: cost {robust.cost:.1f}, worst-station P {robust.probability:.4f}")
 
     findings = _findings(ws.data, sens.data, rows, orient.data)
     results["findings"] = [dict(claim=c, model=m, verdict=v) for c, m, v in findings]
@@ -204,26 +298,73 @@ def reproduce(
     return results
 
 
+def _grade_cost_table(machine: Machine) -> list[str]:
+    """Markdown: the cost of every component at every grade of its range (the model file's cost model)."""
+    grades = sorted({g for c in machine.components.values() for g in c.grade_values})
+    lines = ["| component | " + " | ".join(f"grade {g}" for g in grades) + " |",
+             "|---|" + "---|" * len(grades)]
+    for comp in machine.components.values():
+        cells = [f"{design.component_cost(comp, g):.1f}" if g in comp.grade_values else "—" for g in grades]
+        lines.append(f"| {comp.name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _seeds_text(seeds: dict[str, Any], n_mc: int) -> str:
+    proc, mc = seeds["table1_procedure"], seeds["table1_monte_carlo"]
+    span = lambda d: (f"{min(d.values())}–{max(d.values())}" if len(d) > 1 else f"{next(iter(d.values()))}")  # noqa: E731
+    return (f"Seeds: the paper's procedure in Table 1 uses seeds {span(proc)} (one per row, in table order), the "
+            f"{n_mc:,d}-sample Monte Carlo seeds {span(mc)}; Figs. 7–8 seed {seeds['figures_7_8']}; the optimum's "
+            f"Monte Carlo seed {seeds['optimum_monte_carlo']}, the robust design's {seeds['robust_monte_carlo']}, "
+            f"the machine yield's {seeds['machine_yield']}. The README's Table 1 states the same seeds.")
+
+
+def _yield_text(yield_mc: dict[str, Any], target: float) -> str:
+    """The whole-machine yield and what it means beside the per-station probabilities."""
+    per = yield_mc.get("per_station", {})
+    independent = float(np.prod(list(per.values()))) if per else float("nan")
+    n = len(per)
+    return (
+        f"Whole-machine yield: {yield_mc['p']:.4f} [{yield_mc['ci'][0]:.4f}, {yield_mc['ci'][1]:.4f}] "
+        f"({yield_mc['samples']:,d} Monte Carlo draws, seed {yield_mc['seed']}, every station at "
+        f"{_pose(yield_mc['pose'])}): the share of machines built to these grades on which all {n} stations are "
+        f"within r at once. "
+        + ("Each station alone meets the target " if per and min(per.values()) >= target else
+           "Station by station ")
+        + f"(per-station shares {', '.join(f'{v:.3f}' for v in per.values())}), but a machine passes only if all of "
+        f"them do. The stations share the slides, so their errors are correlated: the yield is "
+        f"{'above' if yield_mc['p'] > independent else 'not above'} the {independent:.4f} that independent "
+        f"stations would give, and below any single station's share. A yield "
+        f"target would need its own (much tighter) allocation; the report's target is per station, as in the paper."
+    )
+
+
 def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
     """The Markdown report."""
     f = results["figures"]
     crit = results["critical_pose"]
     mp = results["workspace"]["max_pose"]
     cal = machine.calibration
+    n_mc = next(iter(rows.values()))["monte_carlo"]["samples"]
     opt_rows = []
     for name, r in rows.items():
         mc = r["monte_carlo"]
-        opt_rows.append(f"| {name} | {', '.join(f'{k}={v}' for k, v in r['grades'].items())} | {r['cost']:.1f} | "
+        opt_rows.append(f"| {name} | {_grades(r['grades'])} | {r['cost']:.1f} | "
                         f"{r['exact']:.4f} | {mc['p']:.4f} | {'yes' if r['exact'] >= results['target'] else 'no'} |")
     bmc = best.monte_carlo
-    opt_rows.append(f"| **optimum** | {', '.join(f'{k}={v}' for k, v in best.grades.items())} | **{best.cost:.1f}** | "
-                    f"{best.probability:.4f} | {bmc.p:.4f} | yes |" if bmc else "")
+    if bmc:
+        opt_rows.append(f"| **optimum** | {_grades(best.grades)} | **{best.cost:.1f}** | "
+                        f"{best.probability:.4f} | {bmc.p:.4f} | yes |")
     rel = best.relaxation or {}
+    angle = next((v for v in mp["pose"] if machine.variables[v].kind == "angle"), None)
+    own = {n: r["own_critical"] for n, r in rows.items()}
+    same_grades = dict(robust.grades) == dict(best.grades)
     lines = [
         f"# {machine.name}: the paper reproduced, then optimised",
         "",
         f"Model: `{Path(machine.source).name}`. Limit r = {results['radius']} mm, target P ≥ {results['target']}. "
-        f"Seed {results['seed']}. Run time {results['elapsed_s']:.1f} s.",
+        f"Run time {results['elapsed_s']:.1f} s.",
+        "",
+        _seeds_text(results["seeds"], n_mc),
         "",
         "The reference machine is a reconstruction: the paper gives topology, ranges and grades but no dimensions "
         "or tolerance values. Every dimension in the model file carries its reason.",
@@ -236,6 +377,9 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         f"{machine.budget.fraction:g} × its half band (3σ), signs from the model file.",
         f"Max-error pose: station {mp['station']}, {_pose(mp['pose'])}: e_v = {mp['value']:.4f} mm "
         f"(paper: chain 1, z at the top, c = 198°, 0.3434 mm under its own, unpublished, error values).",
+        "It is the largest e_v of a grid of poses, refined by a local optimiser; Fig. 3 and the error map mark this "
+        "refined pose, while their curves and cells are drawn on coarser grids, so the largest value drawn can sit "
+        "a grid step away from it.",
         "",
         f"![Fig. 3]({f.get('fig3_angle', '')})",
         f"![Fig. 3(b)]({f.get('fig3b_orientation', '')})",
@@ -258,10 +402,20 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         "|---|---|---|",
         *[f"| {c} | {m} | {v} |" for c, m, v in findings],
         "",
+        "Sensitivity labels: the paper's `t1a2y` is the y offset between bodies t1 and a2, the model's "
+        "`a2-t1.pos.ey`; a rank is the place among all parameters of that kind, by |S_k|.",
+        "",
         "## 4. Accuracy synthesis: Table 1 side by side (paper §4)",
         "",
         f"All schemes at the statistically critical pose of the primary scheme: station {crit['station']}, "
         f"{_pose(crit['pose'])}.",
+        "",
+        "The statistically critical pose is the pose of the lowest P(e_v ≤ r) for the random errors of a scheme; "
+        f"it is not the max-error pose of §1 ({angle} = {mp['pose'][angle]:.4g}), which is the largest e_v of one "
+        "deterministic error vector with signed values. P depends only on the covariance, which has no signs. "
+        "Each grade assignment has its own critical pose: "
+        + "; ".join(f"{n}: station {o['station']}, {_pose(o['pose'])}" for n, o in own.items())
+        + (f"; the optimum of §5: station {best.critical.station}, {_pose(best.critical.pose)}." if angle else "."),
         "",
         _table1_markdown(rows, results["target"]),
         f"![Fig. 7]({f['fig7_parameters']})",
@@ -269,26 +423,43 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         "",
         "## 5. Least-cost grades (what the paper did by hand)",
         "",
-        "Costs are the model file's stated assumption (reciprocal cost–tolerance model, relative units).",
+        "Costs are the model file's stated assumption (reciprocal cost–tolerance model, relative units). "
+        "Cost of each component at each grade:",
         "",
-        f"| scheme | grades | cost | exact P | MC P ({next(iter(rows.values()))['monte_carlo']['samples']:,d}) | meets target |",
+        *_grade_cost_table(machine),
+        "",
+        f"| scheme | grades | cost | exact P | MC P ({n_mc:,d}) | meets target |",
         "|---|---|---|---|---|---|",
         *opt_rows,
         "",
-        f"The optimum is proven least-cost: {best.allocation.iterations} MILP solves, cuts {best.allocation.cuts}, "
+        f"The optimum is {'proven least-cost' if best.optimal else 'the best found (not proven optimal)'}: "
+        f"{best.allocation.iterations} MILP solves, {_cuts_text(best.allocation.cuts)}, "
         f"{best.exact_time_s:.2f} s of exact search; its own critical pose is station {best.critical.station}, "
         f"{_pose(best.critical.pose)}."
         + (f" Monte Carlo on the nonlinear model: {bmc.p:.4f} [{bmc.ci[0]:.4f}, {bmc.ci[1]:.4f}]." if bmc else ""),
         "",
-        f"Continuous relaxation (Clarabel): lower bound {rel.get('lower_bound', float('nan')):.1f}, "
-        f"continuous optimum {rel.get('continuous_cost', float('nan')):.1f}; cost lost to discrete grades "
-        f"{(rel.get('cost_lost_to_discrete') or float('nan')):.1f}.",
+        f"Continuous relaxation (Clarabel), with grades allowed to vary continuously between catalogue grades: "
+        f"no design at all, discrete or continuous, meets the target below {rel.get('lower_bound', float('nan')):.1f} "
+        f"(a certified lower bound); the best continuous design found costs "
+        f"{rel.get('continuous_cost', float('nan')):.1f}, so restricting to catalogue grades costs "
+        f"{(rel.get('cost_lost_to_discrete') or float('nan')):.1f}. The bound lies "
+        f"{(rel.get('gap_to_lower_bound') or float('nan')):.1f} below the optimum because it uses only a necessary "
+        f"condition for P ≥ target; the optimum's optimality is proven by the exact search, not by this bound.",
         "",
-        f"Robust design, every station: {', '.join(f'{k}={v}' for k, v in robust.grades.items())}, cost {robust.cost:.1f}, "
-        f"worst-station P {robust.probability:.4f}; whole-machine yield (all six stations within r at once, "
-        f"Monte Carlo) {yield_mc['p']:.4f} [{yield_mc['ci'][0]:.4f}, {yield_mc['ci'][1]:.4f}].",
+        f"Robust design, every station at its own critical pose: {_grades(robust.grades)}, cost {robust.cost:.1f}, "
+        f"worst-station P {robust.probability:.4f}."
+        + (f" It ties the plain optimum (same grades, same cost): the optimum's worst station is station "
+           f"{best.critical.station}, and with these grades every other station already meets the target, so "
+           f"asking for all stations costs nothing more." if same_grades else
+           f" It differs from the plain optimum and costs {robust.cost - best.cost:+.1f} more: some station other "
+           f"than {best.critical.station} needs tighter grades."),
+        "",
+        _yield_text(yield_mc, results["target"]),
         "",
         f"![Pareto]({f['pareto']})",
+        "",
+        "The Pareto figure: the least cost for each probability target (staircase), the named schemes, the target "
+        f"P ≥ {results['target']} (dotted) and the optimum (star).",
         "",
     ]
     return "\n".join(lines)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from allocator.report import figures
 from allocator.analysis import sensitivity
@@ -13,6 +13,7 @@ from allocator.analysis import workspace
 from ..model.machine import Machine
 from allocator.model.tolerances import budget_vector
 from allocator.kinematics.errormodel import error_model
+from allocator.kinematics.transforms import is_angular
 
 
 @dataclass
@@ -26,6 +27,39 @@ class Section:
 
 def _fmt_pose(pose: Mapping[str, float]) -> str:
     return ", ".join(f"{k} = {v:.4g}" for k, v in pose.items())
+
+
+def scheme_label(machine: Machine, scheme: str | Mapping[str, int]) -> str:
+    """How a text or a figure names a grade assignment: its scheme name, else what differs from one.
+
+    The CLI resolves ``--scheme`` plus ``--grade`` into a full mapping; a mapping equal to a
+    named scheme is that scheme, any other is named by its differences from the closest one.
+    """
+    if isinstance(scheme, str):
+        return scheme
+    grades = dict(scheme)
+    for name, named in machine.schemes.items():
+        if dict(named) == grades:
+            return name
+    if not machine.schemes:
+        return "grades " + ", ".join(f"{k}={v}" for k, v in grades.items())
+    base, named = min(machine.schemes.items(),
+                      key=lambda kv: sum(kv[1].get(k) != v for k, v in grades.items()))
+    diff = [f"{k}={v}" for k, v in grades.items() if named.get(k) != v]
+    return f"{base} with " + ", ".join(diff)
+
+
+def largest_jacobian_entries(jacobian: Mapping[str, Sequence[float]], top: int = 5) -> dict[str, list[tuple[str, str, float]]]:
+    """The ``top`` largest |∂e_i/∂δ_k| among linear and among angular parameters.
+
+    The two kinds are ranked apart because their units differ (mm/mm against mm/rad).
+    Each entry is (parameter, component x|y|z, value).
+    """
+    out: dict[str, list[tuple[str, str, float]]] = {"linear": [], "angular": []}
+    for name, column in jacobian.items():
+        for axis, value in zip("xyz", column):
+            out["angular" if is_angular(name) else "linear"].append((name, axis, float(value)))
+    return {kind: sorted(rows, key=lambda r: -abs(r[2]))[:top] for kind, rows in out.items()}
 
 
 def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> Section:
@@ -55,6 +89,11 @@ def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> 
         f"  orientation error = ({eps[0] * 1e6:+.3f}, {eps[1] * 1e6:+.3f}, {eps[2] * 1e6:+.3f}) urad   "
         f"tool-axis deviation = {dev * 1e6:.3f} urad"
     )
+    largest = largest_jacobian_entries(data["jacobian"])
+    for kind, unit in (("linear", "mm/mm"), ("angular", "mm/rad")):
+        if largest[kind]:
+            text += (f"\n  largest Jacobian entries, {kind} parameters ({unit}): "
+                     + ", ".join(f"de_{a}/d[{p}] {v:+.4g}" for p, a, v in largest[kind]))
     return Section(data, text)
 
 
@@ -72,7 +111,8 @@ def orientation_analysis(
     figs: dict[str, str] = {}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        figs["fig3b_orientation"] = str(figures.fig3b_orientation(sw, out / f"fig3b_orientation_vs_{sw.variable}.png"))
+        figs["fig3b_orientation"] = str(figures.fig3b_orientation(sw, out / f"fig3b_orientation_vs_{sw.variable}.png",
+                                                                   units=units(machine)))
     mx = sw.maxima()
     u = sw.unit
     text = "\n".join([
@@ -85,6 +125,11 @@ def orientation_analysis(
          f"  max tool-axis deviation {mx['tilt']['max_rad'] * 1e6:.2f} urad at {mx['tilt']['at_max']:.4g} {u}"),
     ])
     return Section({"orientation_sweep": sw.to_dict()}, text, figs)
+
+
+def units(machine: Machine) -> dict[str, str]:
+    """Unit label of every joint variable, for figure titles."""
+    return {v: machine.variables[v].unit for v in machine.variable_names}
 
 
 def map_variables(machine: Machine, station: str) -> tuple[tuple[str, str] | None, dict[str, Any]]:
@@ -130,16 +175,21 @@ def workspace_analysis(
     figs: dict[str, str] = {}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+        u = units(machine)
         if angle:
-            figs["fig3_angle"] = str(figures.fig3(sweeps[angle], out / "fig3_error_vs_angle.png"))
+            figs["fig3_angle"] = str(figures.fig3(sweeps[angle], out / "fig3_error_vs_angle.png", units=u,
+                                                  peak=(best.pose[angle], best.value)))
         if len(lengths) >= 2:
-            figs["fig4_lengths"] = str(figures.fig4(sweeps[lengths[0]], sweeps[lengths[1]], out / "fig4_error_vs_slides.png"))
+            figs["fig4_lengths"] = str(figures.fig4(sweeps[lengths[0]], sweeps[lengths[1]],
+                                                    out / "fig4_error_vs_slides.png", units=u))
         figs["fig5_stations"] = str(figures.fig5(comparison, out / "fig5_stations.png", include_ev=True))
         if pair is not None:
             a, b = pair
             emap = workspace.error_map(machine, st, a, b, fixed=best.pose)
             map_info["max_e_v_mm"] = float(emap.ev.max())
-            figs["error_map"] = str(figures.error_map_figure(emap, out / f"error_map_{a}_{b}.png"))
+            # The map's fixed variables are the max-error pose's, so that pose lies on the map.
+            figs["error_map"] = str(figures.error_map_figure(emap, out / f"error_map_{a}_{b}.png", units=u,
+                                                             peak=(best.pose, best.value)))
     largest = comparison.largest if hasattr(comparison, "largest") else None
     lines = [
         f"max-error pose: station {best.station} at {_fmt_pose(best.pose)}: e_v = {best.value:.5f} mm "
@@ -171,16 +221,18 @@ def sensitivity_analysis(
     conv = sensitivity.convergence(machine, station, nodes=grid)
     local = sensitivity.local_sensitivity(machine, station, pose)
     contrib = sensitivity.variance_contributions(machine, station, pose, scheme)
+    label = scheme_label(machine, scheme)
     data = {
         "station": station, "pose": dict(pose),
         "workspace": sens.to_dict(), "convergence": conv.to_dict(),
-        "local": local.to_dict(), "variance_contributions": contrib.to_dict(),
+        "local": local.to_dict(), "variance_contributions": contrib.to_dict(), "scheme": label,
     }
     figs: dict[str, str] = {}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         figs["fig6_sensitivity"] = str(figures.fig6(sens, out / "fig6_sensitivity.png"))
-        figs["variance"] = str(figures.variance_figure(contrib, out / "variance_contributions.png"))
+        figs["variance"] = str(figures.variance_figure(contrib, out / "variance_contributions.png",
+                                                       scheme=label, units=units(machine)))
         figs["convergence"] = str(figures.convergence_figure(conv, out / "sensitivity_convergence.png"))
     lin = sens.ranking(top=3, kind="linear")
     ang = sens.ranking(top=3, kind="angular")
@@ -194,7 +246,7 @@ def sensitivity_analysis(
         + ", ".join(f"{c:.2g}" for c in conv.max_abs_change)
         + ("" if conv.max_standard_error is None else
            "; max standard error per level: " + ", ".join(f"{e:.2g}" for e in conv.max_standard_error)),
-        f"variance contributions at {_fmt_pose(pose)} (scheme {scheme if isinstance(scheme, str) else 'custom'}):",
+        f"variance contributions at {_fmt_pose(pose)} (scheme {label}):",
         "  " + ", ".join(f"{c} {v:.1f}%" for c, v in sorted(contrib.by_component.items(), key=lambda kv: -kv[1])),
         "  top parameters: " + ", ".join(f"{p} {v:.1f}%" for p, v in contrib.ranking(top)),
     ]
