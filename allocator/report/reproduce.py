@@ -22,7 +22,7 @@ from ..errors import AllocatorError
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
-from .sections import orientation_analysis, sensitivity_analysis, workspace_analysis
+from .sections import grade_cost_table, orientation_analysis, sensitivity_analysis, workspace_analysis
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
@@ -298,17 +298,6 @@ def reproduce(
     return results
 
 
-def _grade_cost_table(machine: Machine) -> list[str]:
-    """Markdown: the cost of every component at every grade of its range (the model file's cost model)."""
-    grades = sorted({g for c in machine.components.values() for g in c.grade_values})
-    lines = ["| component | " + " | ".join(f"grade {g}" for g in grades) + " |",
-             "|---|" + "---|" * len(grades)]
-    for comp in machine.components.values():
-        cells = [f"{design.component_cost(comp, g):.1f}" if g in comp.grade_values else "—" for g in grades]
-        lines.append(f"| {comp.name} | " + " | ".join(cells) + " |")
-    return lines
-
-
 def _seeds_text(seeds: dict[str, Any], n_mc: int) -> str:
     proc, mc = seeds["table1_procedure"], seeds["table1_monte_carlo"]
     span = lambda d: (f"{min(d.values())}–{max(d.values())}" if len(d) > 1 else f"{next(iter(d.values()))}")  # noqa: E731
@@ -426,7 +415,7 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         "Costs are the model file's stated assumption (reciprocal cost–tolerance model, relative units). "
         "Cost of each component at each grade:",
         "",
-        *_grade_cost_table(machine),
+        *grade_cost_table(machine),
         "",
         f"| scheme | grades | cost | exact P | MC P ({n_mc:,d}) | meets target |",
         "|---|---|---|---|---|---|",

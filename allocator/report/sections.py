@@ -62,6 +62,19 @@ def largest_jacobian_entries(jacobian: Mapping[str, Sequence[float]], top: int =
     return {kind: sorted(rows, key=lambda r: -abs(r[2]))[:top] for kind, rows in out.items()}
 
 
+def grade_cost_table(machine: Machine) -> list[str]:
+    """Markdown: the cost of every component at every grade of its range (the model file's cost model)."""
+    from allocator.allocation.design import component_cost
+
+    grades = sorted({g for c in machine.components.values() for g in c.grade_values})
+    lines = ["| component | " + " | ".join(f"grade {g}" for g in grades) + " |",
+             "|---|" + "---|" * len(grades)]
+    for comp in machine.components.values():
+        cells = [f"{component_cost(comp, g):.1f}" if g in comp.grade_values else "—" for g in grades]
+        lines.append(f"| {comp.name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def pose_analysis(machine: Machine, station: str, pose: Mapping[str, float]) -> Section:
     """Error, e_v and the Jacobian (keyed by parameter) at one pose, for the budget vector."""
     model = error_model(machine, station)

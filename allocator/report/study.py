@@ -22,7 +22,7 @@ from allocator.model import load_model
 from allocator.model.machine import Machine
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import StagedFolder, write_json, write_text
-from allocator.report.sections import orientation_analysis, sensitivity_analysis, workspace_analysis
+from allocator.report.sections import grade_cost_table, orientation_analysis, sensitivity_analysis, workspace_analysis
 from allocator.synthesis import montecarlo
 
 DEFAULT_TARGET = 0.667
@@ -73,7 +73,8 @@ def _allocation(machine: Machine, fig_dir: Path, *, target: float, radius: float
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     front = pareto_front(problem, pareto_targets(target))
     schemes = {n: {"cost": c["cost"], "probability": c["probability"]} for n, c in best.comparisons.items()}
-    figs = {"pareto": str(pareto_figure(front, schemes, fig_dir / "pareto.png", radius=radius))}
+    figs = {"pareto": str(pareto_figure(front, schemes, fig_dir / "pareto.png", radius=radius, target=target,
+                                        optimum=(best.probability, best.cost)))}
     return {"design": best.to_dict(), "pareto": [p.to_dict() for p in front]}, figs
 
 
@@ -221,6 +222,10 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
              f"{d['pose_rounds']} pose round(s))." if d["optimal"] else
              f"Not proven optimal: the search stopped at its time limit with the best grades found, a certified "
              f"lower bound {a.get('lower_bound', float('nan')):.1f} and a gap of {100 * (a.get('gap') or 0):.1f} %."),
+            "",
+            "Cost of each component at each grade (the model file's cost models):",
+            "",
+            *grade_cost_table(machine),
             "",
             "| scheme | cost | P at its critical pose | meets target | optimum saves |",
             "|---|---|---|---|---|",
