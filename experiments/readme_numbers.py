@@ -86,13 +86,32 @@ def five_axis_example() -> dict[str, Any]:
             "mc": {k: res.monte_carlo.to_dict()[k] for k in ("p", "ci", "samples", "seed")}, "schemes": schemes}
 
 
+def least_cost_ties(summary: dict[str, Any]) -> list[dict[str, int]]:
+    """Every assignment at the least cost that meets the target, by brute force over the grade ranges.
+
+    The constraints are the optimum's critical poses, as in the exact search; the list is
+    in enumeration order, so the same code gives the same list.
+    """
+    import allocator
+    from allocator.allocation import design
+    from allocator.allocation.bruteforce import all_optima
+
+    machine = allocator.load_model("shoe_last")
+    best = design.allocate(machine, target=summary["target"], radius=summary["radius"], mc_samples=0,
+                           with_relaxation=False)
+    problem = design.build_problem(machine, best.constraints, target=summary["target"], radius=summary["radius"])
+    return [dict(t) for t in all_optima(problem)]
+
+
 def record() -> list[Path]:
     """Run ``allocator reproduce`` and the five_axis example; save their summaries."""
     from allocator.report.reproduce import reproduce
 
     with tempfile.TemporaryDirectory() as tmp:
         results = reproduce(tmp, log=lambda m: None)
-    REPRODUCE_RECORD.write_text(json.dumps(summarise(results), indent=2) + "\n", encoding="utf-8")
+    summary = summarise(results)
+    summary["optimum"]["ties"] = least_cost_ties(summary)
+    REPRODUCE_RECORD.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     FIVE_AXIS_RECORD.write_text(json.dumps(five_axis_example(), indent=2) + "\n", encoding="utf-8")
     return [REPRODUCE_RECORD, FIVE_AXIS_RECORD]
 
@@ -133,6 +152,7 @@ def block_table1() -> str:
                      f"{_ci(r['mc'])} | {r['cost']:.0f} |")
     lines.append(f"| **least cost** | **{_g(best['grades'])}** | — | — | **{best['probability']:.4f}** | "
                  f"{_ci(best['mc'])} | **{best['cost']:.0f}** |")
+    ties = best.get("ties") or [best["grades"]]
     way2 = rows["way2"]
     saving = 100.0 * (1.0 - best["cost"] / way2["cost"])
     below = "below even the failing primary scheme" if best["cost"] < rows["primary"]["cost"] else "above the primary scheme"
@@ -143,7 +163,45 @@ def block_table1() -> str:
         f"the paper. The optimum meets it at {saving:.0f} % less than Way 2 and {below}, under the model file's "
         "stated cost assumption (a reciprocal cost–tolerance model in relative units: the paper gives no costs).",
     ]
+    if len(ties) > 1:
+        lines += ["", f"{len(ties)} assignments tie at this least cost (brute force over the grade ranges, at the "
+                  f"optimum's critical poses): " + "; ".join(_g(t) for t in ties) + ". The search returns one of them."]
     return "\n".join(lines)
+
+
+def _readme_example_machine():
+    """The README's complete example model file, loaded as a user would load it."""
+    import allocator
+
+    text = README.read_text(encoding="utf-8")
+    start = text.index("### A complete example")
+    begin = text.index("```toml\n", start) + len("```toml\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "xy_stage.toml"
+        path.write_text(text[begin:text.index("```", begin)], encoding="utf-8")
+        return allocator.load_model(path)
+
+
+def block_sigma_example() -> str:
+    """The worked grade → band → σ example, computed from the README's own example file."""
+    from allocator.model.standards import tolerance_um
+    from allocator.model.tolerances import sigmas, tolerance_bands
+
+    machine = _readme_example_machine()
+    scheme = next(iter(machine.schemes))
+    comp = machine.components["x guide"]
+    grade = machine.schemes[scheme]["x guide"]
+    lin, ang = comp.governs[0], comp.governs[1]
+    bands, sig = tolerance_bands(machine, scheme), sigmas(machine, scheme)
+    t_lin, t_ang = tolerance_um(lin.table, lin.size, grade), tolerance_um(ang.table, ang.size, grade)
+    p_lin, p_ang = "bed-xslide.mot.ex", "bed-xslide.mot.ax"
+    return (
+        f"For example, in the file at the end of this section, under the scheme `{scheme}` (x guide at grade "
+        f"{grade}): `{lin.table}` at L = {lin.size:g} mm, grade {grade}, gives t = {t_lin:g} µm, so `{p_lin}` has a "
+        f"band of {bands[p_lin]:g} mm and σ = {sig[p_lin]:g} mm; `{ang.table}` at L = {ang.size:g} mm, grade {grade}, "
+        f"gives t = {t_ang:g} µm, over the span of {ang.span:g} mm a band of {_sci(bands[p_ang])} rad, so `{p_ang}` "
+        f"has σ = {_sci(sig[p_ang])} rad."
+    )
 
 
 def block_five_axis() -> str:
@@ -223,6 +281,7 @@ def block_performance_allocation() -> str:
 
 BLOCKS: dict[str, Callable[[], str]] = {
     "table1": block_table1,
+    "sigma-example": block_sigma_example,
     "five-axis-example": block_five_axis,
     "performance-mc": block_performance_mc,
     "performance-allocation": block_performance_allocation,

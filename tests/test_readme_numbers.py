@@ -92,3 +92,12 @@ def test_the_five_axis_example_record_is_what_the_code_computes() -> None:
     mc = montecarlo.simulate(machine, rec["grades"], station=rec["station"], pose=rec["pose"], radius=rec["radius"],
                              samples=rec["mc"]["samples"], seed=rec["mc"]["seed"])
     assert mc.p == rec["mc"]["p"]
+
+
+def test_the_recorded_ties_are_every_least_cost_assignment(record) -> None:
+    """The README lists the tied optima; brute force over the grade ranges finds the same ones."""
+    ties = record["optimum"]["ties"]
+    assert record["optimum"]["grades"] in ties
+    assert _script().least_cost_ties(record) == ties
+    costs = {round(design.scheme_cost(allocator.load_model("shoe_last"), t), 9) for t in ties}
+    assert len(costs) == 1 and costs.pop() == pytest.approx(record["optimum"]["cost"], rel=1e-12)
