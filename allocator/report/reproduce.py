@@ -106,8 +106,11 @@ def table1(machine: Machine, *, pose_station: str, pose: dict, radius: float, se
 
 def _table1_markdown(rows: dict[str, Any], target: float) -> str:
     n = next(iter(rows.values()))["monte_carlo"]["samples"] if rows else 0
-    head = ("| scheme | paper | paper's procedure (827 × 9): mean | runs | exact (first order) | "
-            f"{n:,d}-sample MC [95 % CI] | meets 0.667 |\n|---|---|---|---|---|---|---|\n")
+    proc = next(iter(rows.values()))["procedure"] if rows else {"samples": 0, "runs": [0]}
+    runs = len(proc["runs"])
+    head = (f"| scheme | paper | paper's procedure ({proc['samples'] // max(runs, 1)} × {runs}): mean | runs | "
+            "exact (first order) | "
+            f"{n:,d}-sample MC [95 % CI] | meets {target:g} |\n|---|---|---|---|---|---|---|\n")
     body = []
     for name, r in rows.items():
         mc = r["monte_carlo"]
@@ -140,8 +143,9 @@ def _fig3b_finding(orient: dict) -> tuple[str, str, str]:
              f"{mx['x']['max_rad'] * 1e6:.1f} / {mx['y']['max_rad'] * 1e6:.1f} µrad")
     verdict = "reproduced" if near else (
         "not reproduced (phase set by unpublished signs; the model's maxima are a quarter turn apart, "
-        "the paper's 18°)" if abs(gap - 90.0) < 5.0 else "not reproduced")
-    return ("Fig. 3(b): x and y angle errors maximal at part angles 126° and 144°", model, verdict)
+        f"the paper's {abs(FIG3B_ANGLES[1] - FIG3B_ANGLES[0]):g}°)" if abs(gap - 90.0) < 5.0 else "not reproduced")
+    return (f"Fig. 3(b): x and y angle errors maximal at part angles {FIG3B_ANGLES[0]:g}° and {FIG3B_ANGLES[1]:g}°",
+            model, verdict)
 
 
 def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> list[tuple[str, str, str]]:
@@ -155,7 +159,7 @@ def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> l
         ("chain 1 has the largest errors (Fig. 5)", f"largest e_v on station {largest}", "reproduced" if largest == "1" else "not reproduced"),
         ("max at the top of z", f"z = {mp['pose'].get('z', float('nan')):.1f} mm" if zvar else "n/a",
          "reproduced" if zvar and mp["pose"]["z"] >= 349.9 else "not reproduced"),
-        ("max at part angle 198°", f"c = {mp['pose'].get('c', float('nan')):.1f}°", "not reproduced (phase set by unpublished signs)"),
+        (f"max at part angle {paper.MAX_ERROR['c_deg']:g}°", f"c = {mp['pose'].get('c', float('nan')):.1f}°", "not reproduced (phase set by unpublished signs)"),
         ("station 1 − station 6, difference of the largest magnitudes of e_x / e_y / e_z over the workspace: "
          + " / ".join(f"{paper.STATION_DIFFERENCE_MM[c]:.4f}" for c in "xyz") + " mm",
          " / ".join(f"{diff[c]:.4f}" for c in "xyz") + " mm",
@@ -170,8 +174,8 @@ def _findings(ws: dict, sens: dict, rows: dict, orient: dict | None = None) -> l
         out.insert(4, _fig3b_finding(orient))
     if "way1" in rows and "way2" in rows:
         w1, w2 = rows["way1"]["exact"], rows["way2"]["exact"]
-        out.append(("Way 1 = 0.6592 < 0.667 (fails)", f"{w1:.4f}", "reproduced" if w1 < paper.TARGET else "not reproduced"))
-        out.append(("Way 2 = 0.7021 ≥ 0.667 (meets)", f"{w2:.4f}", "reproduced" if w2 >= paper.TARGET else "not reproduced"))
+        out.append((f"Way 1 = {paper.TABLE1_MEAN['way1']:.4f} < {paper.TARGET:g} (fails)", f"{w1:.4f}", "reproduced" if w1 < paper.TARGET else "not reproduced"))
+        out.append((f"Way 2 = {paper.TABLE1_MEAN['way2']:.4f} ≥ {paper.TARGET:g} (meets)", f"{w2:.4f}", "reproduced" if w2 >= paper.TARGET else "not reproduced"))
     return out
 
 
@@ -365,7 +369,8 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         f"Deterministic error vector: scheme `{machine.budget.scheme}`, every parameter at "
         f"{machine.budget.fraction:g} × its half band (3σ), signs from the model file.",
         f"Max-error pose: station {mp['station']}, {_pose(mp['pose'])}: e_v = {mp['value']:.4f} mm "
-        f"(paper: chain 1, z at the top, c = 198°, 0.3434 mm under its own, unpublished, error values).",
+        f"(paper: chain {paper.MAX_ERROR['station']}, z at the {paper.MAX_ERROR['z'].replace(' of travel', '')}, "
+        f"c = {paper.MAX_ERROR['c_deg']:g}°, {paper.MAX_ERROR['value_mm']:g} mm under its own, unpublished, error values).",
         "It is the largest e_v of a grid of poses, refined by a local optimiser; Fig. 3 and the error map mark this "
         "refined pose, while their curves and cells are drawn on coarser grids, so the largest value drawn can sit "
         "a grid step away from it.",
