@@ -272,6 +272,23 @@ def block_performance_mc() -> str:
     return "\n".join(lines)
 
 
+def block_performance_startup() -> str:
+    b = _load("bench_startup.json")
+    best = b["best_s"]
+    check, numpy_s = best["allocator check shoe_last"], best["python -c 'import numpy'"]
+    load = ", ".join(f"{x:g}" for x in b["load_average_before"])
+    text = (
+        f"Start-up (`python experiments/bench_startup.py`, best of {b['repeats']} fresh processes, load average "
+        f"{load} at the start): `allocator check shoe_last` takes {check:.2f} s, "
+        f"{b['ratio_check_to_numpy']:.1f}× `python -c 'import numpy'` ({numpy_s:.2f} s); cvxpy, scipy.stats, "
+        "scipy.optimize and matplotlib are imported on first use."
+    )
+    if "before" in b:
+        text += (f" Before the deferred imports (commit {b['before']['commit']}) the ratio was "
+                 f"{b['before']['ratio_check_to_numpy']:.1f}×.")
+    return text
+
+
 def block_performance_allocation() -> str:
     sys.path.insert(0, str(ROOT / "experiments"))
     import bench_allocation_scale
@@ -284,6 +301,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "sigma-example": block_sigma_example,
     "five-axis-example": block_five_axis,
     "performance-mc": block_performance_mc,
+    "performance-startup": block_performance_startup,
     "performance-allocation": block_performance_allocation,
 }
 

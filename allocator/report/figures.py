@@ -113,6 +113,8 @@ def fig3b_orientation(sweep: "OrientationSweep", path: str | Path, *, units: Map
     for j, k in enumerate(("x", "y", "z")):
         a.plot(sweep.values, urad[:, j], color=_COLOURS[k], label=f"$\\varepsilon_{k}$")
     for j, k in enumerate(("x", "y")):
+        if np.ptp(urad[:, j]) <= 1e-9 * max(1.0, float(np.max(np.abs(urad[:, j])))):
+            continue  # constant along the sweep: it has no place of its maximum
         i = int(np.argmax(urad[:, j]))
         a.plot(sweep.values[i], urad[i, j], "o", color=_COLOURS[k],
                label=f"max $\\varepsilon_{k}$ at {sweep.values[i]:.0f} {sweep.unit}")
