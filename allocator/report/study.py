@@ -159,7 +159,11 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
         f"Model `{Path(machine.source).name}`: {len(machine.stations)} station(s), {len(machine.variables)} "
         f"variable(s) ({variables}), {len(machine.parameters)} error parameters, {len(machine.components)} "
         f"components, schemes {', '.join(machine.schemes)}. Limit r = {radius:g} mm, target P ≥ {target:g}, "
-        f"seed {results['seed']}. Run time {results['elapsed_s']:.1f} s.",
+        f"Run time {results['elapsed_s']:.1f} s.",
+        "",
+        (f"Seeds: the Monte Carlo of the i-th scheme (in the order below, from 0) uses seed {results['seed']} + i, "
+         f"the optimum's seed {results['seed']}; {results['mc_samples']:,d} samples each."
+         if results.get("mc_samples") else "Monte Carlo skipped (0 samples)."),
         "",
         "## 1. Error over the workspace",
         "",
