@@ -22,7 +22,7 @@ from allocator.model import load_model
 from allocator.model.machine import Machine
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import StagedFolder, write_json, write_text
-from allocator.report.sections import orientation_analysis, sensitivity_analysis, workspace_analysis
+from allocator.report.sections import grade_cost_table, orientation_analysis, sensitivity_analysis, workspace_analysis
 from allocator.synthesis import montecarlo
 
 DEFAULT_TARGET = 0.667
@@ -73,7 +73,8 @@ def _allocation(machine: Machine, fig_dir: Path, *, target: float, radius: float
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     front = pareto_front(problem, pareto_targets(target))
     schemes = {n: {"cost": c["cost"], "probability": c["probability"]} for n, c in best.comparisons.items()}
-    figs = {"pareto": str(pareto_figure(front, schemes, fig_dir / "pareto.png", radius=radius))}
+    figs = {"pareto": str(pareto_figure(front, schemes, fig_dir / "pareto.png", radius=radius, target=target,
+                                        optimum=(best.probability, best.cost)))}
     return {"design": best.to_dict(), "pareto": [p.to_dict() for p in front]}, figs
 
 
@@ -158,7 +159,11 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
         f"Model `{Path(machine.source).name}`: {len(machine.stations)} station(s), {len(machine.variables)} "
         f"variable(s) ({variables}), {len(machine.parameters)} error parameters, {len(machine.components)} "
         f"components, schemes {', '.join(machine.schemes)}. Limit r = {radius:g} mm, target P ≥ {target:g}, "
-        f"seed {results['seed']}. Run time {results['elapsed_s']:.1f} s.",
+        f"Run time {results['elapsed_s']:.1f} s.",
+        "",
+        (f"Seeds: the Monte Carlo of the i-th scheme (in the order below, from 0) uses seed {results['seed']} + i, "
+         f"the optimum's seed {results['seed']}; {results['mc_samples']:,d} samples each."
+         if results.get("mc_samples") else "Monte Carlo skipped (0 samples)."),
         "",
         "## 1. Error over the workspace",
         "",
@@ -221,6 +226,10 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
              f"{d['pose_rounds']} pose round(s))." if d["optimal"] else
              f"Not proven optimal: the search stopped at its time limit with the best grades found, a certified "
              f"lower bound {a.get('lower_bound', float('nan')):.1f} and a gap of {100 * (a.get('gap') or 0):.1f} %."),
+            "",
+            "Cost of each component at each grade (the model file's cost models):",
+            "",
+            *grade_cost_table(machine),
             "",
             "| scheme | cost | P at its critical pose | meets target | optimum saves |",
             "|---|---|---|---|---|",
