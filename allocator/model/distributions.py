@@ -26,18 +26,36 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import optimize, special
+
+from allocator import _lazy_module
+
+# scipy.special is only needed when shapes are drawn; `import allocator` stays light.
+special = _lazy_module("scipy.special")
 
 SHAPES = ("normal", "uniform", "truncated_normal")
 
 
 def _truncated_sd(c: float) -> float:
     """Standard deviation of a unit normal truncated at ``±c``."""
-    mass = special.erf(c / math.sqrt(2.0))
+    mass = math.erf(c / math.sqrt(2.0))
     return math.sqrt(1.0 - 2.0 * c * math.exp(-0.5 * c * c) / math.sqrt(2.0 * math.pi) / mass)
 
 
-TRUNCATION_C = float(optimize.brentq(lambda c: c - 3.0 * _truncated_sd(c), 1.0, 3.0, xtol=1e-15))
+def _solve_cut() -> float:
+    """Root of ``c − 3 τ(c)`` on [1, 3] by bisection (plain floats: no scipy at import)."""
+    low, high = 1.0, 3.0
+    for _ in range(200):
+        mid = 0.5 * (low + high)
+        if mid - 3.0 * _truncated_sd(mid) < 0.0:
+            low = mid
+        else:
+            high = mid
+        if high - low <= 1e-15:
+            break
+    return 0.5 * (low + high)
+
+
+TRUNCATION_C = _solve_cut()
 """Cut of the truncated normal in units of its underlying scale (``c = 3 τ(c)``)."""
 
 
