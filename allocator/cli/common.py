@@ -177,3 +177,9 @@ def angle_limit_from_args(args: argparse.Namespace) -> float | None:
     """``--angle-limit`` in rad, or None when not given."""
     text = getattr(args, "angle_limit", None)
     return None if text is None else parse_angle(text)
+
+
+def add_scheduler(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--scheduler", metavar="local|tcp://HOST:PORT", default=None,
+                   help=f"run on Dask ({what}): 'local' starts a 2-worker cluster, tcp://HOST:PORT joins a running "
+                   "scheduler; without Dask installed the command runs in-process (default: in-process)")

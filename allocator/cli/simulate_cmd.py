@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from ..errors import AllocatorError
 from allocator.model.tolerances import variances
-from allocator.synthesis import orientation
+from allocator.synthesis import importance, orientation
 from .common import (
-    add_angle_limit, add_grid, add_model, add_output, add_scheme, add_station_pose, angle_limit_from_args, emit,
+    add_angle_limit, add_grid, add_scheduler, add_model, add_output, add_scheme, add_station_pose, angle_limit_from_args, emit,
     grades_from_args, load, parse_grid, parse_pose,
 )
 
-METHODS = ("exact", "mc", "paper", "qmc", "all")
+METHODS = ("exact", "mc", "paper", "qmc", "is", "all")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,7 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--radius", type=float, default=synthesis.DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples (default 10^6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--method", choices=METHODS, default="exact", help="exact | mc | paper (827 x 9) | qmc | all")
+    p.add_argument("--method", choices=METHODS, default="exact",
+                   help="exact | mc | paper (827 x 9) | qmc | is (importance sampling of rare failures "
+                   "P(e_v > r)) | all (mc, paper, qmc)")
+    p.add_argument("--margin", type=float, default=importance.DEFAULT_MARGIN,
+                   help="--method is: truncation margin below the first-order failure radius (default 0.02)")
+    add_scheduler(p, "--method mc: sample chunks as tasks")
     p.add_argument("--distribution", choices=("normal", "uniform"), default="normal",
                    help="parameter distribution: normal with sigma = t/6 (default) or uniform over the band")
     add_angle_limit(p)
@@ -74,10 +80,25 @@ def run(args: argparse.Namespace) -> int:
         f"  exact (first order{', Gaussian approximation' if args.distribution == 'uniform' else ''}): P = {exact:.6f}",
     ]
     methods = ("mc", "paper", "qmc") if args.method == "all" else (() if args.method == "exact" else (args.method,))
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None and "mc" not in methods:
+        sys.stderr.write("allocator: --scheduler applies to --method mc; running in-process\n")
     for method in methods:
-        est = montecarlo.simulate(machine, grades, station=station, pose=pose, radius=args.radius,
-                                  samples=args.samples, seed=args.seed, method=method,
-                                  distribution=args.distribution)
+        if method == "is":
+            lines += _importance(machine, grades, station, pose, args, data)
+            continue
+        if method == "mc" and scheduler is not None:
+            from allocator import distributed
+
+            with distributed.connect(scheduler) as client:
+                est, info = distributed.simulate_mc(machine, grades, station=station, pose=pose, radius=args.radius,
+                                                    samples=args.samples, seed=args.seed,
+                                                    distribution=args.distribution, client=client)
+            data["cluster"] = info
+        else:
+            est = montecarlo.simulate(machine, grades, station=station, pose=pose, radius=args.radius,
+                                      samples=args.samples, seed=args.seed, method=method,
+                                      distribution=args.distribution)
         data[method] = est.to_dict()
         lines.append(
             f"  {method:5s} ({est.samples:,d} samples, seed {est.seed}): P = {est.p:.4f}  "
@@ -87,11 +108,23 @@ def run(args: argparse.Namespace) -> int:
     if len(methods) == 1:
         # Flat keys for the single-method case: p, ci, samples, seed.
         only = data[methods[0]]
-        data.update({k: only[k] for k in ("p", "ci", "samples", "seed")})
+        data.update({k: only[k] for k in ("p", "ci", "samples", "seed", "p_fail", "ci_fail", "ess") if k in only})
     if theta is not None:
         lines += _orientation(machine, grades, station, pose, theta, bool(methods), args, data)
     emit(args, data, "\n".join(lines), "simulate")
     return 0
+
+
+def _importance(machine, grades, station, pose, args, data) -> list[str]:
+    """``--method is``: P(e_v > r) by importance sampling on the nonlinear chain."""
+    est = importance.simulate(machine, grades, station=station, pose=pose, radius=args.radius, samples=args.samples,
+                              seed=args.seed, margin=args.margin, distribution=args.distribution)
+    data["is"] = est.to_dict()
+    return [
+        f"  is    ({est.samples:,d} samples, seed {est.seed}): P(e_v > r) = {est.p_fail:.4e}  95% CI "
+        f"[{est.ci_fail[0]:.4e}, {est.ci_fail[1]:.4e}]  ESS {est.ess:,.0f}  {est.elapsed_s:.2f} s",
+        f"        exact first order: P(e_v > r) = {est.p_fail_first_order:.4e}; P = 1 - p_fail = {est.p:.10f}",
+    ]
 
 
 def _orientation(machine, grades, station, pose, theta, with_mc, args, data) -> list[str]:
