@@ -15,7 +15,7 @@ from ..allocation import best_probability_within_budget, pareto_front
 from ..errors import AllocatorError
 from allocator.synthesis import orientation
 from .common import (
-    add_angle_limit, add_grid, add_model, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
+    add_angle_limit, add_grid, add_model, add_scheduler, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
 )
 
 
@@ -59,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--targets", default="0.55:0.85:13", metavar="LO:HI:N", help="targets, LO:HI:N or a comma list")
     q.add_argument("--budgets", metavar="B1,B2,...", help="also the best probability reachable within each cost budget")
     _add_common(q)
+    add_scheduler(q, "one target per task")
     q.set_defaults(func=run_pareto)
 
 
@@ -152,6 +153,18 @@ def _targets(text: str) -> list[float]:
     return values
 
 
+def _front(args, machine, problem, constraints, targets, theta):
+    """The front in-process (one shared cut pool), or one target per Dask task with --scheduler."""
+    if args.scheduler is not None:
+        from allocator import distributed
+
+        with distributed.connect(args.scheduler) as client:
+            if client is not None:
+                return distributed.pareto_front(machine, constraints, targets, radius=args.radius, angle_limit=theta,
+                                                solver=args.solver, time_limit=args.time_limit, client=client)
+    return pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit, progress=_Progress("pareto"))
+
+
 def run_pareto(args: argparse.Namespace) -> int:
     machine = load(args)
     targets = _targets(args.targets)
@@ -177,8 +190,7 @@ def run_pareto(args: argparse.Namespace) -> int:
     else:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
     problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius, angle_limit=theta)
-    front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit,
-                         progress=_Progress("pareto"))
+    front = _front(args, machine, problem, constraints, targets, theta)
     schemes = {}
     for name, grades in machine.schemes.items():
         if theta is None:
