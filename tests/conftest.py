@@ -43,3 +43,19 @@ def random_poses(machine: Machine, rng: np.random.Generator, n: int) -> np.ndarr
     """``n`` poses drawn uniformly inside the variable ranges, internal units (mm, rad)."""
     bounds = machine.bounds_internal()
     return rng.uniform(bounds[:, 0], bounds[:, 1], size=(n, len(bounds)))
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """A 2-worker LocalCluster (processes, one thread each) shared by the cluster tests."""
+    pytest.importorskip("distributed")
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()

@@ -1,0 +1,199 @@
+"""Rare failures by importance sampling.
+
+Oracles:
+
+- a linear model, where P(‖A δ‖ > r) is known exactly: the χ²₃ tail in closed form for an
+  isotropic map, the generalized chi-square (:func:`ball_probability`) otherwise, for
+  p_fail from 1e-3 to 1e-9;
+- coverage of the 95 % interval over many seeds (the interval is honest, not only the mean);
+- the machines' first-order chains against their exact first-order value;
+- the nonlinear chain against plain Monte Carlo at a moderate p_fail.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import allocator
+from allocator.cli import main
+from allocator.errors import AllocatorError
+from allocator.prob import ball_probability
+from allocator.synthesis import exact, importance, montecarlo
+from tests.test_ndim import model_text
+
+# Within 3.3 standard errors (99.9 %): a bias shows, a fixed seed's bad luck does not.
+Z_CHECK = 3.3
+P_FAILS = [1e-3, 1e-5, 1e-7, 1e-9]
+
+
+def _linear(a: np.ndarray):
+    return lambda delta: np.linalg.norm(delta @ a.T, axis=1)
+
+
+def _se(est: importance.ImportanceEstimate) -> float:
+    return (est.ci_fail[1] - est.ci_fail[0]) / (2 * 1.959964)
+
+
+@pytest.mark.parametrize("p_fail", P_FAILS)
+def test_isotropic_linear_model_against_the_chi_square_tail(p_fail: float) -> None:
+    # ‖A δ‖² / σ² ~ χ²₃ when A has orthonormal rows scaled by σ: the tail is closed form.
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.standard_normal((7, 3)))
+    a = 0.02 * q.T  # 3 x 7, singular values 0.02
+    scale = np.ones(7)
+    r = 0.02 * np.sqrt(stats.chi2.isf(p_fail, 3))
+    truth = stats.chi2.sf((r / 0.02) ** 2, 3)
+    est = importance.failure_probability(_linear(a), a, scale, r, samples=20_000, seed=3)
+    assert abs(est.p_fail - truth) <= Z_CHECK * _se(est)
+    # Isotropic: every weight is the same, only the margin slice is random (≈ 1/√N).
+    assert _se(est) / truth < 0.01
+
+
+@pytest.mark.parametrize("p_fail", P_FAILS)
+def test_anisotropic_linear_model_against_the_generalized_chi_square(p_fail: float) -> None:
+    rng = np.random.default_rng(2)
+    u, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    v, _ = np.linalg.qr(rng.standard_normal((9, 3)))
+    a = u @ np.diag([0.03, 0.012, 0.004]) @ v.T
+    scale = rng.uniform(0.5, 2.0, 9)
+    cov = (a * scale**2) @ a.T
+    # The radius whose exact first-order tail is p_fail (bisection on the exact CDF).
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
+    r = 0.5 * (lo + hi)
+    truth = 1.0 - ball_probability(cov, r)
+    assert truth == pytest.approx(p_fail, rel=1e-3)
+    est = importance.failure_probability(_linear(a), a, scale, r, samples=100_000, seed=4)
+    assert abs(est.p_fail - truth) <= Z_CHECK * _se(est)
+    # The target of the issue: 10 % relative error (95 %) with the default sample count.
+    assert est.relative_half_width <= 0.10
+    assert 0 < est.ess <= est.samples and est.rank == 3
+
+
+def test_the_interval_covers_the_truth_at_its_nominal_rate() -> None:
+    a = np.array([[0.03, 0.0, 0.0, 0.01], [0.0, 0.015, 0.0, 0.0], [0.0, 0.0, 0.002, 0.0]])
+    scale = np.ones(4)
+    cov = a @ a.T
+    r = 0.2
+    truth = 1.0 - ball_probability(cov, r)
+    assert 1e-10 < truth < 1e-8
+    seeds = range(300)
+    hits = 0
+    for seed in seeds:
+        est = importance.failure_probability(_linear(a), a, scale, r, samples=1000, seed=seed)
+        hits += est.ci_fail[0] <= truth <= est.ci_fail[1]
+    coverage = hits / len(seeds)
+    # 300 seeds: a binomial sd of 1.3 % around 95 %; the band is about ±3.5 sd.
+    assert 0.90 <= coverage <= 0.99, coverage
+
+
+def test_same_seed_same_numbers_and_seeds_differ() -> None:
+    a = np.diag([0.02, 0.01, 0.005])
+    r = 0.12
+    one = importance.failure_probability(_linear(a), a, np.ones(3), r, samples=50_000, seed=7)
+    two = importance.failure_probability(_linear(a), a, np.ones(3), r, samples=50_000, seed=7)
+    other = importance.failure_probability(_linear(a), a, np.ones(3), r, samples=50_000, seed=8)
+    assert (one.p_fail, one.ci_fail, one.ess) == (two.p_fail, two.ci_fail, two.ess)
+    assert one.p_fail != other.p_fail
+
+
+def test_a_failure_inside_the_truncation_is_reported() -> None:
+    # A chain 10 % larger than its first-order map fails where the proposal does not look:
+    # the estimate is biased low, and says so.
+    a = np.diag([0.02, 0.01, 0.005])
+    r = 0.12
+    with pytest.warns(RuntimeWarning, match="truncation"):
+        est = importance.failure_probability(lambda d: 1.1 * np.linalg.norm(d @ a.T, axis=1), a, np.ones(3), r,
+                                             samples=20_000, seed=1)
+    assert est.min_radius_ratio < 1.0 - 0.5 * importance.DEFAULT_MARGIN
+    # A wide enough margin removes the bias: the truth is the tail at r / 1.1.
+    truth = 1.0 - ball_probability(1.21 * a @ a.T, r)
+    wide = importance.failure_probability(lambda d: 1.1 * np.linalg.norm(d @ a.T, axis=1), a, np.ones(3), r,
+                                          samples=100_000, seed=1, margin=0.2)
+    assert abs(wide.p_fail - truth) <= Z_CHECK * _se(wide)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> allocator.Machine:
+    path = tmp_path_factory.mktemp("is") / "two_axis.toml"
+    path.write_text(model_text(2))
+    return allocator.load_model(path)
+
+
+def _machines(written: allocator.Machine) -> list[allocator.Machine]:
+    return [allocator.load_model(n) for n in ("shoe_last", "vmc_3axis", "five_axis")] + [written]
+
+
+def _radius_for(machine, scheme, station, pose, p_fail: float) -> float:
+    cov = exact.covariance(machine, scheme, station=station, pose=pose)
+    lo, hi = 0.0, 10.0 * float(np.sqrt(np.trace(cov)))
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def test_first_order_chain_of_every_machine_against_its_exact_value(written) -> None:
+    for machine in _machines(written):
+        scheme = next(iter(machine.schemes))
+        crit = exact.critical_pose(machine, scheme, radius=0.05)
+        r = _radius_for(machine, scheme, crit.station, crit.pose, 1e-6)
+        est = importance.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                                  samples=30_000, seed=11, chain="first-order")
+        assert est.p_fail_first_order == pytest.approx(1e-6, rel=1e-3)
+        assert abs(est.p_fail - est.p_fail_first_order) <= Z_CHECK * _se(est), machine.name
+
+
+def test_nonlinear_chain_against_plain_monte_carlo(written) -> None:
+    for machine in (allocator.load_model("shoe_last"), written):
+        scheme = next(iter(machine.schemes))
+        crit = exact.critical_pose(machine, scheme, radius=0.05)
+        r = _radius_for(machine, scheme, crit.station, crit.pose, 5e-3)
+        mc = montecarlo.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                                 samples=2_000_000, seed=5)
+        est = importance.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                                  samples=40_000, seed=5)
+        p_mc = 1.0 - mc.p
+        se_mc = np.sqrt(p_mc * (1 - p_mc) / mc.samples)
+        assert abs(est.p_fail - p_mc) <= Z_CHECK * np.hypot(se_mc, _se(est)), machine.name
+        assert est.chain == "nonlinear" and est.p == pytest.approx(1.0 - est.p_fail)
+
+
+def test_bad_input_is_one_clear_error() -> None:
+    machine = allocator.load_model("vmc_3axis")
+    pose = {"x": 0.0, "y": 0.0, "z": 0.0}
+    with pytest.raises(AllocatorError, match="distribution 'uniform'; allowed: 'normal'"):
+        importance.simulate(machine, "standard", station=1, pose=pose, distribution="uniform")
+    with pytest.raises(AllocatorError, match="samples"):
+        importance.simulate(machine, "standard", station=1, pose=pose, samples=1)
+    with pytest.raises(AllocatorError, match="margin"):
+        importance.simulate(machine, "standard", station=1, pose=pose, margin=1.5)
+    with pytest.raises(AllocatorError, match="identically zero"):
+        importance.failure_probability(lambda d: np.zeros(len(d)), np.zeros((3, 2)), np.ones(2), 0.1, samples=10)
+
+
+def test_cli_method_is_json(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["simulate", "vmc_3axis", "--station", "1", "--pose", "x=0,y=0,z=0", "--radius", "0.05",
+                 "--method", "is", "--samples", "20000", "--seed", "2", "--json"])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    lib = importance.simulate(allocator.load_model("vmc_3axis"), "standard", station=1,
+                              pose={"x": 0.0, "y": 0.0, "z": 0.0}, radius=0.05, samples=20_000, seed=2)
+    assert data["p_fail"] == lib.p_fail and data["ci_fail"] == list(lib.ci_fail) and data["ess"] == lib.ess
+    assert data["p"] == pytest.approx(1.0 - data["p_fail"])
+    se = (data["ci_fail"][1] - data["ci_fail"][0]) / (2 * 1.959964)
+    assert abs(data["p_fail"] - data["is"]["p_fail_first_order"]) <= Z_CHECK * se
+
+
+def test_cli_uniform_with_is_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["simulate", "vmc_3axis", "--station", "1", "--pose", "x=0,y=0,z=0", "--method", "is",
+                 "--distribution", "uniform"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "allowed: 'normal'" in err
