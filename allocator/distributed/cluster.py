@@ -72,7 +72,8 @@ def connect(scheduler: str | None, *, n_workers: int = LOCAL_WORKERS) -> Iterato
 
     if scheduler == "local":
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", worker_dashboard_address=None,
+                               silence_logs=logging.ERROR)
         try:
             with Client(cluster) as client:
                 yield client

@@ -1,0 +1,168 @@
+"""Runs on Dask: the cluster's counts and fronts against the single process.
+
+Oracles: :func:`allocator.synthesis.montecarlo.simulate` (one process, the same seed) for
+the Monte Carlo count, with and without a worker killed mid-run; the in-process
+:func:`allocator.allocation.pareto_front` for the costs of the front.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import pytest
+
+import allocator
+from allocator import distributed
+from allocator.allocation import design, pareto_front
+from allocator.cli import main
+from allocator.distributed import cluster, tasks
+from allocator.errors import AllocatorError
+from allocator.model.loader import machine_from_dict
+from allocator.synthesis import montecarlo
+from tests.conftest import parsed_model
+from tests.test_ndim import model_text
+
+POSE = {"x": 0.0, "y": 250.0, "z": -200.0}
+
+
+@pytest.fixture(scope="module")
+def vmc() -> allocator.Machine:
+    return allocator.load_model("vmc_3axis")
+
+
+def test_chunk_plans_cover_every_block_exactly() -> None:
+    block = montecarlo.PROGRESS_BLOCK
+    for samples, per in [(1, 1), (10, 3), (block, block), (block + 5, block // 3), (3 * block - 1, 1 << 20)]:
+        plan = tasks.plan_chunks(samples, per)
+        assert sum(stop - start for _, _, start, stop in plan) == samples
+        for b, length, start, stop in plan:
+            assert length == min(block, samples - b * block) and 0 <= start < stop <= length
+            assert stop - start <= per
+        # Consecutive, no gaps, no overlaps, block by block.
+        flat = [(b * block + start, b * block + stop) for b, _, start, stop in plan]
+        assert all(flat[i][1] == flat[i + 1][0] for i in range(len(flat) - 1)) and flat[0][0] == 0
+
+
+def test_in_process_chunks_equal_the_single_process_count(vmc) -> None:
+    # Two blocks, split unevenly: sub-block draws from the counter-based stream, and a
+    # whole (short) last block counted by the kernel's own loop.
+    samples = montecarlo.PROGRESS_BLOCK + 300_000
+    ref = montecarlo.simulate(vmc, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=9)
+    est, info = tasks.simulate_mc(vmc, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=9,
+                                  task_samples=1_500_000, progress=False)
+    assert info["tasks"] == 4 and info["scheduler"] == "in-process"
+    assert est.hits == ref.hits and est.p == ref.p and est.ci == ref.ci
+    assert 0 < ref.hits < samples
+
+
+def test_two_worker_cluster_gives_the_single_process_count(vmc, dask_client) -> None:
+    ref = montecarlo.simulate(vmc, "standard", station=1, pose=POSE, radius=0.04, samples=900_000, seed=4)
+    est, info = distributed.simulate_mc(vmc, "standard", station=1, pose=POSE, radius=0.04, samples=900_000,
+                                        seed=4, client=dask_client, task_samples=100_000, progress=False)
+    assert info["workers"] == 2 and info["tasks"] == 9
+    assert est.hits == ref.hits and 0 < ref.hits < 900_000
+
+
+def test_a_worker_killed_mid_run_gives_the_same_count(vmc, dask_client, tmp_path) -> None:
+    path = tmp_path / "two_axis.toml"
+    path.write_text(model_text(2))
+    machine = allocator.load_model(path)
+    pose = {name: 0.5 * (v.lower + v.upper) for name, v in machine.variables.items()}
+    scheme = next(iter(machine.schemes))
+    radius = 0.6 * float(montecarlo.sample_errors(machine, scheme, station=1, pose=pose, samples=2000)[1].mean())
+    ref = montecarlo.simulate(machine, scheme, station=1, pose=pose, radius=radius, samples=2_400_000, seed=21)
+    before = dask_client.run(os.getpid)
+    killed = []
+
+    def kill_one(done: int, total: int) -> None:
+        if done == 1:
+            pid = sorted(before.values())[0]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    est, info = distributed.simulate_mc(machine, scheme, station=1, pose=pose, radius=radius, samples=2_400_000,
+                                        seed=21, client=dask_client, task_samples=100_000, progress=False,
+                                        on_result=kill_one)
+    assert killed and info["tasks"] == 24
+    assert est.hits == ref.hits and 0 < ref.hits < 2_400_000
+    dask_client.wait_for_workers(2, timeout=60)
+    after = dask_client.run(os.getpid)
+    assert killed[0] not in after.values()  # the worker really died (its nanny started a new one)
+
+
+def test_pareto_on_the_cluster_has_the_in_process_costs(vmc, dask_client) -> None:
+    crit = allocator.synthesis.critical_pose(vmc, "standard", radius=0.05)
+    constraints = [(crit.station, crit.pose)]
+    targets = [0.55, 0.7, 0.85, 0.95]
+    problem = design.build_problem(vmc, constraints, target=targets[0], radius=0.05)
+    local = pareto_front(problem, targets)
+    remote = distributed.pareto_front(vmc, constraints, targets, radius=0.05, client=dask_client, progress=False)
+    assert [p.target for p in remote] == [p.target for p in local]
+    assert [p.feasible for p in remote] == [p.feasible for p in local]
+    assert [p.cost for p in remote] == pytest.approx([p.cost for p in local], rel=1e-12)
+    assert all(p.result.probability >= p.target for p in remote if p.feasible)
+
+
+def test_cli_simulate_on_a_running_scheduler_equals_the_single_process(dask_client, capsys) -> None:
+    args = ["simulate", "vmc_3axis", "--station", "1", "--pose", "x=0,y=250,z=-200", "--radius", "0.04",
+            "--method", "mc", "--samples", "500000", "--seed", "3", "--json"]
+    assert main(args) == 0
+    single = json.loads(capsys.readouterr().out)
+    address = dask_client.scheduler.address
+    assert address.startswith("tcp://")
+    assert main(args + ["--scheduler", address]) == 0
+    captured = capsys.readouterr()
+    on_cluster = json.loads(captured.out)
+    assert on_cluster["mc"]["hits"] == single["mc"]["hits"] and on_cluster["p"] == single["p"]
+    assert on_cluster["cluster"]["workers"] == 2 and on_cluster["cluster"]["scheduler"] == address
+    assert "monte carlo tasks: 1/1 done" in captured.err
+
+
+def test_the_embedded_local_cluster_has_the_stated_shape() -> None:
+    with cluster.connect("local") as client:
+        workers = client.scheduler_info()["workers"].values()
+        assert len(workers) == cluster.LOCAL_WORKERS
+        assert all(w["nthreads"] == 1 for w in workers)
+        # Separate processes: each worker reports its own pid.
+        pids = client.run(os.getpid)
+        assert len(set(pids.values())) == cluster.LOCAL_WORKERS and os.getpid() not in pids.values()
+
+
+def test_without_dask_the_command_runs_in_process_and_says_so_once(monkeypatch, capsys) -> None:
+    monkeypatch.setattr(cluster, "dask_available", lambda: False)
+    monkeypatch.setattr(cluster, "_said_in_process", False)
+    for _ in range(2):
+        with cluster.connect("local") as client:
+            assert client is None
+    err = capsys.readouterr().err
+    assert err.count("running in-process") == 1 and "allocator[dask]" in err
+    args = ["simulate", "vmc_3axis", "--station", "1", "--pose", "x=0,y=250,z=-200", "--method", "mc",
+            "--samples", "20000", "--json"]
+    assert main(args + ["--scheduler", "local"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["cluster"]["scheduler"] == "in-process"
+
+
+def test_bad_scheduler_and_unfiled_machine_are_one_line_errors(capsys) -> None:
+    with pytest.raises(AllocatorError, match="tcp://HOST:PORT"):
+        with cluster.connect("localhost:8786"):
+            pass
+    with cluster.connect(None) as client:
+        assert client is None
+    machine = machine_from_dict(parsed_model("vmc_3axis"))
+    with pytest.raises(AllocatorError, match="model file"):
+        tasks.MachineSpec.of(machine)
+    code = main(["pareto", "vmc_3axis", "--targets", "0.6", "--scheduler", "cluster"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "--scheduler" in err
+
+
+def test_spec_rebuilds_the_same_machine(vmc) -> None:
+    spec = tasks.MachineSpec.of(vmc)
+    rebuilt = spec.machine()
+    assert rebuilt is spec.machine()  # kept per process
+    assert rebuilt.parameters == vmc.parameters and dict(rebuilt.schemes) .keys() == dict(vmc.schemes).keys()
+    assert montecarlo.simulate(rebuilt, "standard", station=1, pose=POSE, samples=10_000, seed=1).hits == \
+        montecarlo.simulate(vmc, "standard", station=1, pose=POSE, samples=10_000, seed=1).hits
