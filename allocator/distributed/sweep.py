@@ -113,12 +113,15 @@ def allocation_task(spec: MachineSpec, target: float, radius: float, variant: Co
                               **dict(options))
     except InfeasibleError as exc:
         return row | {"feasible": False, "cost": None, "probability": None, "optimal": None, "station": None,
-                      "pose": None, "grades": None, "pose_rounds": None, "solve_time_s": None, "note": str(exc)}
+                      "pose": None, "grades": None, "pose_rounds": None, "solve_time_s": None, "note": str(exc),
+                      "constraints": []}
     return row | {
         "feasible": True, "cost": float(res.cost), "probability": float(res.probability),
         "optimal": bool(res.optimal), "station": res.critical.station, "pose": dict(res.critical.pose),
         "grades": dict(res.grades), "pose_rounds": int(res.pose_rounds), "solve_time_s": float(res.solve_time_s),
         "note": "",
+        # The final pose set: the optimum is proven for it (and holds at the critical pose).
+        "constraints": [{"station": st, "pose": dict(p)} for st, p in res.constraints],
     }
 
 
