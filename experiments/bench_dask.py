@@ -42,6 +42,31 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+def readme_block(record: dict) -> str:
+    """The README's Dask figures, from a record of this script."""
+    sim, kill, sw = record["simulate"], record["killed_worker"], record["sweep"]
+    load = ", ".join(f"{x:g}" for x in record["load_before"])
+
+    def same(flag: bool) -> str:
+        return "equal" if flag else "NOT equal"
+
+    return "\n".join([
+        f"Recorded by `python experiments/bench_dask.py` ({record['cpus']} cores, load average before the run {load}; "
+        "`experiments/results/bench_dask.json`), a LocalCluster of 2 worker processes with 1 thread each "
+        f"(start-up {record['cluster_start_s']:.1f} s):",
+        "",
+        "| run | workers | tasks | wall s, one process | wall s, cluster | result |",
+        "|---|---|---|---|---|---|",
+        f"| `simulate` shoe_last, {sim['samples']:,d} samples | {sim['workers']} | {sim['tasks']} | "
+        f"{sim['wall_single_s']:.1f} (2 threads) | {sim['wall_cluster_s']:.1f} | count {same(sim['equal'])} "
+        f"({sim['hits_cluster']:,d}) |",
+        f"| the same with seed 2, one worker killed (SIGKILL) after the first finished task | {sim['workers']} | {kill['tasks']} | – | "
+        f"{kill['wall_cluster_s']:.1f} | count {same(kill['equal'])} ({kill['hits_cluster']:,d}) |",
+        f"| `sweep` shoe_last, {sw['tasks']} allocations | {sw['workers']} | {sw['tasks']} | "
+        f"{sw['wall_in_process_s']:.1f} | {sw['wall_cluster_s']:.1f} | rows {same(sw['equal'])} |",
+    ])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_dask.json"))

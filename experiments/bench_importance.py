@@ -41,6 +41,26 @@ def _radius_for(cov: np.ndarray, p_fail: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def readme_block(record: dict) -> str:
+    """The README's rare-failure table, from a record of this script."""
+    load = ", ".join(f"{x:g}" for x in record["load_before"])
+    lines = [
+        f"Recorded by `python experiments/bench_importance.py` ({record['cpus']} cores, load average before the run "
+        f"{load}; `experiments/results/bench_importance.json`): P(e_v > r) on the compiled nonlinear chain at each "
+        f"machine's critical pose, {record['samples']:,d} samples, seed {record['seed']}, the radius set so that the "
+        "exact first-order tail takes each value:",
+        "",
+        "| machine | exact first order | importance sampling | 95 % interval | ± | ESS | s | plain MC samples for the same ± |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in record["rows"]:
+        lines.append(
+            f"| {r['machine']} | {r['p_fail_first_order']:.2e} | {r['p_fail']:.4e} | "
+            f"[{r['ci_fail'][0]:.4e}, {r['ci_fail'][1]:.4e}] | {100 * r['relative_half_width']:.1f} % | "
+            f"{r['ess']:,.0f} | {r['wall_s']:.2f} | {r['plain_mc_samples_for_same_half_width']:.1e} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_importance.json"))

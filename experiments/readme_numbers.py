@@ -221,11 +221,27 @@ def block_performance_allocation() -> str:
     return bench_allocation_scale.readme_block(_load("bench_allocation_scale.json"))
 
 
+def block_rare_failures() -> str:
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import bench_importance
+
+    return bench_importance.readme_block(_load("bench_importance.json"))
+
+
+def block_dask() -> str:
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import bench_dask
+
+    return bench_dask.readme_block(_load("bench_dask.json"))
+
+
 BLOCKS: dict[str, Callable[[], str]] = {
     "table1": block_table1,
     "five-axis-example": block_five_axis,
     "performance-mc": block_performance_mc,
     "performance-allocation": block_performance_allocation,
+    "rare-failures": block_rare_failures,
+    "dask": block_dask,
 }
 
 
