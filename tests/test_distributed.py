@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 
 import pytest
 
@@ -87,9 +88,18 @@ def test_a_worker_killed_mid_run_gives_the_same_count(vmc, dask_client, tmp_path
                                         on_result=kill_one)
     assert killed and info["tasks"] == 24
     assert est.hits == ref.hits and 0 < ref.hits < 2_400_000
-    dask_client.wait_for_workers(2, timeout=60)
-    after = dask_client.run(os.getpid)
-    assert killed[0] not in after.values()  # the worker really died (its nanny started a new one)
+    # The worker really died: within a minute its nanny has started a new process.
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            dask_client.wait_for_workers(2, timeout=10)
+            after = dask_client.run(os.getpid, on_error="ignore")
+        except Exception:  # a worker list that still names the dead process: ask again
+            after = {}
+        if len(after) == 2 and killed[0] not in after.values() or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert len(after) == 2 and killed[0] not in after.values()
 
 
 def test_pareto_on_the_cluster_has_the_in_process_costs(vmc, dask_client) -> None:
@@ -166,3 +176,15 @@ def test_spec_rebuilds_the_same_machine(vmc) -> None:
     assert rebuilt.parameters == vmc.parameters and dict(rebuilt.schemes) .keys() == dict(vmc.schemes).keys()
     assert montecarlo.simulate(rebuilt, "standard", station=1, pose=POSE, samples=10_000, seed=1).hits == \
         montecarlo.simulate(vmc, "standard", station=1, pose=POSE, samples=10_000, seed=1).hits
+
+
+def test_cli_pareto_on_a_running_scheduler_has_the_in_process_front(dask_client, capsys) -> None:
+    args = ["pareto", "vmc_3axis", "--targets", "0.6,0.8,0.97", "--json"]
+    assert main(args) == 0
+    local = json.loads(capsys.readouterr().out)
+    assert main(args + ["--scheduler", dask_client.scheduler.address]) == 0
+    captured = capsys.readouterr()
+    remote = json.loads(captured.out)
+    assert [p["cost"] for p in remote["front"]] == pytest.approx([p["cost"] for p in local["front"]], rel=1e-12)
+    assert remote["constraints"] == local["constraints"] and remote["schemes"] == local["schemes"]
+    assert "pareto targets: 3/3 done" in captured.err
