@@ -13,7 +13,6 @@ Oracles:
 from __future__ import annotations
 
 import json
-import warnings
 
 import numpy as np
 import pytest

@@ -75,9 +75,11 @@ class ScaledCost(CostModel):
     factor: float
 
     def cost(self, grade: int, tolerance_um: float | None = None) -> float:
+        """``factor`` times the base model's cost."""
         return self.factor * self.base.cost(grade, tolerance_um)
 
     def to_dict(self) -> dict[str, Any]:
+        """The base model's dictionary with the factor (for records; not a model-file entry)."""
         return {"model": "scaled", "factor": self.factor, "base": self.base.to_dict()}
 
 

@@ -10,7 +10,6 @@ returns what the first attempt would have.
 from __future__ import annotations
 
 import hashlib
-import math
 import time
 import tomllib
 from dataclasses import dataclass
@@ -53,6 +52,7 @@ class MachineSpec:
 
     @property
     def digest(self) -> str:
+        """SHA-256 of the text: a changed file is a different machine."""
         return hashlib.sha256(self.text.encode()).hexdigest()
 
     def machine(self) -> Machine:
@@ -238,8 +238,3 @@ def pareto_front(
     cons = [(str(s), {k: float(v) for k, v in p.items()}) for s, p in constraints]
     calls = [(spec, cons, t, float(radius), angle_limit, solver, float(time_limit)) for t in ts]
     return run_tasks(client, pareto_target, calls, label="pareto targets", progress=progress)
-
-
-def finite_or_none(x: float | None) -> float | None:
-    """JSON-friendly number."""
-    return None if x is None or not math.isfinite(x) else float(x)
