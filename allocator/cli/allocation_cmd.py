@@ -166,6 +166,10 @@ def _front(args, machine, problem, constraints, targets, theta):
 
 
 def run_pareto(args: argparse.Namespace) -> int:
+    if args.scheduler is not None:
+        from allocator.distributed.cluster import check_scheduler
+
+        check_scheduler(args.scheduler)  # before any work: a typo is one line, at once
     machine = load(args)
     targets = _targets(args.targets)
     grid = parse_grid(args.grid, machine)

@@ -81,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
     ]
     methods = ("mc", "paper", "qmc") if args.method == "all" else (() if args.method == "exact" else (args.method,))
     scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:
+        from allocator.distributed.cluster import check_scheduler
+
+        check_scheduler(scheduler)
     if scheduler is not None and "mc" not in methods:
         sys.stderr.write("allocator: --scheduler applies to --method mc; running in-process\n")
     for method in methods:
