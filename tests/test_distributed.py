@@ -188,3 +188,25 @@ def test_cli_pareto_on_a_running_scheduler_has_the_in_process_front(dask_client,
     assert [p["cost"] for p in remote["front"]] == pytest.approx([p["cost"] for p in local["front"]], rel=1e-12)
     assert remote["constraints"] == local["constraints"] and remote["schemes"] == local["schemes"]
     assert "pareto targets: 3/3 done" in captured.err
+
+
+def test_chunks_of_a_correlated_shaped_model_equal_the_single_process_count(tmp_path) -> None:
+    # Correlations and a non-normal shape route the draws through the model's transform:
+    # the tasks must apply the same one as the single-process run.
+    from allocator.model import builtin_models
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    text = text.replace('[components."y axis"]', '[components."y axis"]\ndistribution = "uniform"', 1)
+    path = tmp_path / "vmc_corr.toml"
+    path.write_text(text + '\n[[correlations]]\nparameters = ["table-column.mot.a?"]\ncoefficient = 0.6\n',
+                    encoding="utf-8")
+    machine = allocator.load_model(path)
+    assert machine.components["y axis"].distribution == "uniform"
+    samples = montecarlo.PROGRESS_BLOCK + 200_000
+    ref = montecarlo.simulate(machine, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=5)
+    est, _ = tasks.simulate_mc(machine, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=5,
+                               task_samples=1_100_000, progress=False)
+    assert est.hits == ref.hits and 0 < ref.hits < samples
+    plain = montecarlo.simulate(machine, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=5,
+                                distribution="normal")
+    assert plain.hits != ref.hits

@@ -196,3 +196,29 @@ def test_cli_uniform_with_is_is_one_line(capsys: pytest.CaptureFixture[str]) -> 
                  "--distribution", "uniform"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "allowed: 'normal'" in err
+
+
+def test_correlated_or_shaped_model_is_refused_not_ignored(tmp_path) -> None:
+    # The proposal assumes independent normal errors: a model file that says otherwise
+    # must stop with one line rather than give a number for another model.
+    from allocator.model import builtin_models
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    pose = {"x": 0.0, "y": 0.0, "z": 0.0}
+    corr = tmp_path / "corr.toml"
+    corr.write_text(text + '\n[[correlations]]\nparameters = ["table-column.mot.a?"]\ncoefficient = 0.6\n',
+                    encoding="utf-8")
+    shaped = tmp_path / "shaped.toml"
+    shaped.write_text(text.replace('[components."y axis"]', '[components."y axis"]\ndistribution = "uniform"', 1),
+                      encoding="utf-8")
+    for path in (corr, shaped):
+        machine = allocator.load_model(path)
+        for distribution in ("model", "normal") if path is corr else ("model",):
+            with pytest.raises(AllocatorError, match="correlated or non-normal"):
+                importance.simulate(machine, "standard", station=1, pose=pose, samples=1000,
+                                    distribution=distribution)
+    # The shipped file has neither: "model" is the same as "normal".
+    plain = allocator.load_model("vmc_3axis")
+    a = importance.simulate(plain, "standard", station=1, pose=pose, samples=5000, seed=3, distribution="model")
+    b = importance.simulate(plain, "standard", station=1, pose=pose, samples=5000, seed=3, distribution="normal")
+    assert a.p_fail == b.p_fail

@@ -70,7 +70,8 @@ DEFAULT_MARGIN = 0.02
 
 DEFAULT_SAMPLES = 100_000
 
-_Z95 = float(stats.norm.ppf(0.975))
+# Φ⁻¹(0.975), written out so that importing the module loads no scipy.stats.
+_Z95 = 1.959963984540054
 _RANK_RTOL = 1e-12
 
 Norms = Callable[[np.ndarray], np.ndarray]
