@@ -38,6 +38,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shlex
 import shutil
 import subprocess
@@ -51,7 +52,7 @@ from pathlib import Path
 
 import casadi
 
-from allocator.compiled import rng
+from allocator.compiled import rng, soa
 from allocator.errors import AllocatorError
 
 C_NAME = "alc_f"
@@ -68,6 +69,13 @@ CFLAGS: tuple[str, ...] = (
 """Compiler flags. ``-ffp-contract=off`` keeps a·b+c from fusing, as the VM does not."""
 
 LDLIBS: tuple[str, ...] = ("-lm",)
+
+MARCH_LEVELS = ("x86-64-v2", "x86-64-v3", "x86-64-v4", "native")
+"""Values ``$ALLOCATOR_MARCH`` may take besides ``none``."""
+
+_CPU_V2 = frozenset({"cx16", "lahf_lm", "popcnt", "pni", "sse4_1", "sse4_2", "ssse3"})
+_CPU_V3 = _CPU_V2 | {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"}
+_CPU_V4 = _CPU_V3 | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}
 
 COMPILE_TIMEOUT_S = 600.0
 
@@ -175,6 +183,52 @@ def find_compiler() -> tuple[list[str] | None, str]:
         if words and shutil.which(words[0]) is not None:
             return words, ""
     return None, "no C compiler: CC is unset and none of cc, gcc, clang is on PATH"
+
+
+def _cpu_flags() -> frozenset[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.startswith("flags"):
+                return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def target_flags() -> tuple[str, ...]:
+    """Instruction-set flag for this CPU: ``-march=x86-64-v4`` (AVX-512), ``-v3`` (AVX2, FMA), ``-v2``, or none.
+
+    Detected at run time from ``/proc/cpuinfo`` (x86-64 Linux), so a library is
+    never built for instructions the machine lacks; the flag is part of the cache
+    key, so a cache shared between machines keeps one library per level.
+    ``$ALLOCATOR_MARCH`` overrides: ``none`` or one of :data:`MARCH_LEVELS`.
+    Results do not depend on the level (``-ffp-contract=off`` keeps FMA
+    hardware from fusing products and sums).
+
+    Returns
+    -------
+    tuple of str
+        Zero or one compiler flag.
+    """
+    env = os.environ.get("ALLOCATOR_MARCH")
+    if env is not None:
+        if env in ("", "none"):
+            return ()
+        if env not in MARCH_LEVELS:
+            raise AllocatorError(
+                f"ALLOCATOR_MARCH: found {env!r}; allowed: 'none' or one of {', '.join(MARCH_LEVELS)}"
+            )
+        return (f"-march={env}",)
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return ()
+    flags = _cpu_flags()
+    if _CPU_V4 <= flags:
+        return ("-march=x86-64-v4",)
+    if _CPU_V3 <= flags:
+        return ("-march=x86-64-v3",)
+    if _CPU_V2 <= flags:
+        return ("-march=x86-64-v2",)
+    return ()
 
 
 def _compiler_id(command: list[str]) -> str:
@@ -286,6 +340,13 @@ ALC_EXPORT int alc_batch(const double** in, const long long* in_stride, double**
 
 def _mc_driver(wrapped: casadi.Function) -> str:
     n_params, n_err = wrapped.nnz_in(0), wrapped.nnz_out(0)
+    lanes = soa.lane_program(wrapped)
+    if lanes is not None:
+        return "".join([
+            "\n/* Monte Carlo driver over blocks of ALC_L samples (see allocator/compiled/soa.py). */\n",
+            f"#include <math.h>\n#define ALC_NP {n_params}\n#define ALC_NE {n_err}\n",
+            rng.c_source(), soa.prelude(n_params), lanes, soa.driver(),
+        ])
     return f"""
 /* Monte Carlo driver: one sample per iteration, draws fused in, nothing buffered.
    mode 0: delta = scale * normal(slot)      mode 1: delta = scale * (2u - 1)
@@ -407,8 +468,19 @@ def _bind(handle: ctypes.CDLL, has_mc: bool) -> None:
         handle.alc_draw.argtypes = [ctypes.c_int, vp, ctypes.c_uint64, ll, ll, vp]
 
 
-def _compile(command: list[str], source: str, target: Path) -> str:
-    """Compile ``source`` into ``target`` atomically; return an error text or ''."""
+def _compile(command: list[str], source: str, target: Path, march: tuple[str, ...] = ()) -> str:
+    """Compile ``source`` into ``target`` atomically; return an error text or ''.
+
+    A compiler that rejects the ``march`` flags (too old for ``x86-64-v3``) is
+    asked again without them.
+    """
+    error = _compile_once(command, source, target, march)
+    if error and march:
+        error = _compile_once(command, source, target, ())
+    return error
+
+
+def _compile_once(command: list[str], source: str, target: Path, march: tuple[str, ...]) -> str:
     global _compile_count
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, c_path = tempfile.mkstemp(prefix=target.stem + ".", suffix=".c", dir=target.parent)
@@ -419,7 +491,7 @@ def _compile(command: list[str], source: str, target: Path) -> str:
         _compile_count += 1
         try:
             done = subprocess.run(
-                [*command, *CFLAGS, c_path, "-o", str(so_tmp), *LDLIBS],
+                [*command, *CFLAGS, *march, c_path, "-o", str(so_tmp), *LDLIBS],
                 capture_output=True,
                 text=True,
                 timeout=COMPILE_TIMEOUT_S,
@@ -472,8 +544,9 @@ def load_library(
     command, reason = find_compiler()
     if command is None:
         return None, wrapped, reason
+    march = target_flags()
     digest = hashlib.sha256(
-        "\0".join([source, shlex.join(command), _compiler_id(command), *CFLAGS, *LDLIBS, sys.platform]).encode()
+        "\0".join([source, shlex.join(command), _compiler_id(command), *CFLAGS, *march, *LDLIBS, sys.platform]).encode()
     ).hexdigest()[:32]
     directory = cache_directory(cache_dir)
     target = directory / f"alc_{digest}.so"
@@ -485,7 +558,7 @@ def load_library(
         if handle is None:
             if not target.exists():
                 try:
-                    error = _compile(command, source, target)
+                    error = _compile(command, source, target, march)
                 except OSError as exc:
                     error = f"cannot write the compile cache {str(directory)!r}: {exc.strerror or exc}"
                 if error:
