@@ -100,6 +100,11 @@ class CompiledLibrary:
         Entries per item of every (dense) input and output.
     has_mc
         Whether the Monte Carlo symbols ``alc_mc`` and ``alc_draw`` exist.
+    lanes
+        Samples per vector block of ``alc_mc`` (see :mod:`allocator.compiled.soa`),
+        or 0 for the scalar driver (one sample at a time through CasADi's C).
+    march
+        The ``-march`` flag the library was built with (empty: the compiler's default).
     """
 
     path: Path
@@ -109,6 +114,8 @@ class CompiledLibrary:
     nnz_in: tuple[int, ...]
     nnz_out: tuple[int, ...]
     has_mc: bool
+    lanes: int = 0
+    march: str = ""
 
 
 _compile_count = 0
@@ -117,6 +124,7 @@ _lock = threading.Lock()
 _loaded: dict[Path, ctypes.CDLL] = {}
 _failed: dict[Path, str] = {}  # a broken compiler is not retried for the same source in this process
 _compiler_ids: dict[tuple[str, ...], str] = {}
+_built_march: dict[Path, str] = {}  # libraries whose compiler refused the -march flag
 
 
 def compile_count() -> int:
@@ -466,6 +474,11 @@ def _bind(handle: ctypes.CDLL, has_mc: bool) -> None:
         handle.alc_mc.argtypes = [ctypes.c_int, vp, vp, ctypes.c_uint64, ll, ll, ctypes.c_double, vp]
         handle.alc_draw.restype = ctypes.c_int
         handle.alc_draw.argtypes = [ctypes.c_int, vp, ctypes.c_uint64, ll, ll, vp]
+        if hasattr(handle, "alc_lane_width"):
+            handle.alc_lane_width.restype = ctypes.c_int
+            handle.alc_lane_width.argtypes = []
+            handle.alc_sincos.restype = ctypes.c_int
+            handle.alc_sincos.argtypes = [vp, ll, vp, vp]
 
 
 def _compile(command: list[str], source: str, target: Path, march: tuple[str, ...] = ()) -> str:
@@ -477,6 +490,8 @@ def _compile(command: list[str], source: str, target: Path, march: tuple[str, ..
     error = _compile_once(command, source, target, march)
     if error and march:
         error = _compile_once(command, source, target, ())
+        if not error:
+            _built_march[target] = ""
     return error
 
 
@@ -578,6 +593,8 @@ def load_library(
         nnz_in=tuple(wrapped.nnz_in(i) for i in range(wrapped.n_in())),
         nnz_out=tuple(wrapped.nnz_out(k) for k in range(wrapped.n_out())),
         has_mc=has_mc,
+        lanes=int(handle.alc_lane_width()) if has_mc and hasattr(handle, "alc_lane_width") else 0,
+        march=_built_march.get(target, " ".join(march)),
     )
     return library, wrapped, ""
 

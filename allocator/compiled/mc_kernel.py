@@ -184,6 +184,18 @@ class MonteCarloKernel:
         return self._batch.compiled
 
     @property
+    def lanes(self) -> int:
+        """Samples per vector block of the compiled kernel; 0 for the scalar driver or the VM."""
+        library = self._batch.library
+        return library.lanes if library is not None else 0
+
+    @property
+    def march(self) -> str:
+        """The ``-march`` flag the kernel was compiled with ('' for the compiler default or the VM)."""
+        library = self._batch.library
+        return library.march if library is not None else ""
+
+    @property
     def fallback_reason(self) -> str:
         """Why the kernel is not compiled (empty when it is)."""
         return self._batch.fallback_reason

@@ -224,6 +224,8 @@ static inline alc_v alc_vabs(alc_v x) {{
 static inline alc_v alc_vsin(alc_v x) {{
   alc_v x2 = x * x;
   alc_v y = x + x * x2 * (-0x1.5555555555555p-3 + x2 * (0x1.1111111111111p-7 - x2 * 0x1.a01a01a01a01ap-13));
+  /* sin keeps the sign of x, also of -0.0 (where the sum above gives +0.0). */
+  y = (alc_v)(((alc_u)y & 0x7FFFFFFFFFFFFFFFULL) | ((alc_u)x & 0x8000000000000000ULL));
   alc_i big = (alc_vabs(x) > {t}) | (x != x);
   if (alc_vany(big)) {{ int alc_l; ALC_LANE if (big[alc_l]) y[alc_l] = sin(x[alc_l]); }}
   return y;
@@ -241,12 +243,14 @@ static inline alc_v alc_vcos(alc_v x) {{
    of lane l); rejected slots (about 1 %) are finished by the scalar routine, so every
    number equals alc_rng_normal's / alc_rng_uniform's. */
 typedef union {{ double d; uint64_t u; }} alc_bits;
+#define ALC_NREJ ((ALC_NP * ALC_L + 7) / 8 * 8)
 {_slot_tables(n_params)}
 static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double* restrict scale,
                              double* restrict out) {{
-  int64_t reject[ALC_NP * ALC_L];
+  unsigned char reject[ALC_NREJ] __attribute__((aligned(8)));
   int64_t any = 0;
   int j;
+  for (j = ALC_NP * ALC_L; j < ALC_NREJ; ++j) reject[j] = 0;
   /* key + (base + l·n + k)·γ = (key + base·γ) + (l·n + k)·γ: one table add per word. */
   uint64_t zbase = key + base * 0x9E3779B97F4A7C15ULL;
   if (mode == 0) {{
@@ -266,16 +270,23 @@ static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double
       x.d = (a.d - 0x1p52) * alc_zig_wi[idx];
       x.u ^= (z & 0x100) << 55;
       r = (int64_t)(m >= alc_zig_ki[idx]);
-      reject[j] = r;
+      reject[j] = (unsigned char)r;
       any |= r;
       out[j] = scale[k] * x.d;
     }}
+    /* About one slot in 80 is rejected: find them eight flags at a time, so that the
+       scan costs 1/8 of the branches (and their mispredictions) of a plain loop. */
     if (any)
-      for (j = 0; j < ALC_NP * ALC_L; ++j)
-        if (reject[j]) {{
-          uint64_t k = (uint64_t)j / ALC_L, l = (uint64_t)j % ALC_L;
-          out[j] = scale[k] * alc_rng_normal_slow(key, base + l * ALC_NP + k);
+      for (j = 0; j < ALC_NREJ; j += 8) {{
+        uint64_t flags;
+        memcpy(&flags, reject + j, 8);
+        while (flags) {{
+          int at = j + __builtin_ctzll(flags) / 8;
+          uint64_t k = (uint64_t)at / ALC_L, l = (uint64_t)at % ALC_L;
+          out[at] = scale[k] * alc_rng_normal_slow(key, base + l * ALC_NP + k);
+          flags &= flags - 1;
         }}
+      }}
   }} else {{
     for (j = 0; j < ALC_NP * ALC_L; ++j) {{
       uint64_t k = (uint64_t)j / ALC_L;
@@ -328,6 +339,22 @@ ALC_EXPORT long long alc_mc(int mode, const double* src, const double* scale, ui
   }
   return count;
 }
+
+/* The lane sin/cos of the kernel on n values (for tests against libm), and the lane width. */
+ALC_EXPORT int alc_sincos(const double* x, long long n, double* s, double* c) {
+  long long b;
+  int alc_l;
+  for (b = 0; b < n; b += ALC_L) {
+    int nl = (n - b < ALC_L) ? (int)(n - b) : ALC_L;
+    alc_v v = alc_vzero(), vs, vc;
+    for (alc_l = 0; alc_l < nl; ++alc_l) v[alc_l] = x[b + alc_l];
+    vs = alc_vsin(v);
+    vc = alc_vcos(v);
+    for (alc_l = 0; alc_l < nl; ++alc_l) { s[b + alc_l] = vs[alc_l]; c[b + alc_l] = vc[alc_l]; }
+  }
+  return 0;
+}
+ALC_EXPORT int alc_lane_width(void) { return ALC_L; }
 
 /* The draws alc_mc uses in modes 0 and 1, for samples first..last-1, as rows of out. */
 ALC_EXPORT int alc_draw(int mode, const double* scale, uint64_t key,
