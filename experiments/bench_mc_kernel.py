@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="smaller sample counts (about 10x)")
     args = parser.parse_args(argv)
     div = 10 if args.quick else 1
+    load_before = [round(x, 2) for x in os.getloadavg()]
     threads = args.threads
     fun = station_function()
     rng = np.random.default_rng(0)
@@ -156,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         row["ratio_vs_a"] = row["samples_per_s"] / base
 
     print(f"station chain: 24 parameters, pose {POSE}, r = {RADIUS} mm, threads = {threads}, "
-          f"compiled = {kernel.compiled}")
+          f"compiled = {kernel.compiled} ({kernel.lanes} lanes, {kernel.march or 'default -march'}), "
+          f"load average before {load_before}")
     print(f"{'path':8} {'samples/s':>12} {'x (a)':>9} {'N':>10} {'P est.':>8}  description")
     for row in rows:
         print(f"{row['path']:8} {row['samples_per_s']:12.4g} {row['ratio_vs_a']:9.1f} {row['n_samples']:10d} "
@@ -164,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
 
     report = {
         "benchmark": "bench_mc_kernel",
+        "load_before": load_before, "load_after": [round(x, 2) for x in os.getloadavg()],
+        "kernel": {"lanes": kernel.lanes, "march": kernel.march},
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "cpus": os.cpu_count(), "threads": threads, "casadi": ca.__version__, "numpy": np.__version__},
         "compiled": kernel.compiled,

@@ -5,10 +5,14 @@ Sections (all on the reference shoe-last model, ``P(e_v ≤ 0.05 mm)``):
 a. Monte Carlo samples/s at station 1's critical pose of the primary scheme:
    (i) a Python loop calling ``ErrorModel.error`` per sample (few samples, scaled);
    (ii) numpy stacks of (N, 4, 4) homogeneous matrices built from the model's joints,
-   checked against the exact model on the same draws; (iii) the CasADi VM,
-   ``Function.map`` on chunks; (iv) the compiled kernel end to end
-   (``MonteCarloKernel.sample``, draws in C); (v) the kernel alone on pre-drawn δ
-   (``MonteCarloKernel.count``). Ratios are against (i). (i)–(iii) draw with numpy.
+   checked against the exact model on the same draws; (ii_arrays) a numpy chain carrying
+   the point as three (N,) arrays (no matrix stacks; one thread, draws included), also
+   checked; (iii) the CasADi VM, ``Function.map`` on chunks; (iv) the compiled kernel end
+   to end (``MonteCarloKernel.sample``, draws in C) on all threads, (iv_1) on one;
+   (v) the kernel alone on pre-drawn δ (``MonteCarloKernel.count``). Ratios are against
+   (i). (i)–(iii) draw with numpy. The issue-12 targets (≥ 3·10⁷ samples/s on 2 cores,
+   ≥ 10× the three-array chain per core) and the fraction of the floating-point peak
+   (:func:`peak_figures`) are computed from these rows.
 b. Exact P against Monte Carlo of equal accuracy: the sample count
    ``N = 1.96² p(1 − p) / h²`` for a 95 % half-width ``h``, its kernel time (measured
    for h = 1e-3, extrapolated linearly in N for h = 1e-4) against one exact evaluation.
@@ -53,6 +57,7 @@ from allocator.allocation import design
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.allocation import brute_force  # noqa: E402
+from allocator.compiled import MonteCarloKernel  # noqa: E402
 from allocator.compiled.batch import default_threads  # noqa: E402
 from allocator.kinematics.errormodel import ErrorModel  # noqa: E402
 from allocator.errors import AllocatorError  # noqa: E402
@@ -225,6 +230,123 @@ def homogeneous_errors(model: ErrorModel, pose: Mapping[str, float] | np.ndarray
     return homogeneous_points(model, pose, d) - homogeneous_points(model, pose, np.zeros((1, d.shape[1])))[0]
 
 
+# ------------------------------------------------- numpy three-array chain baseline
+def _rotate(axis: int, angle: np.ndarray, p: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """``R_axis(angle) · p`` for per-sample angles, the point as three (N,) arrays (signs as in :func:`_rotations`)."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y, z = p
+    if axis == 0:
+        return x, c * y - s * z, s * y + c * z
+    if axis == 1:
+        return c * x + s * z, y, c * z - s * x
+    return c * x - s * y, s * x + c * y, z
+
+
+def _affine(t: np.ndarray, p: tuple[np.ndarray, ...], inverse: bool = False) -> tuple[np.ndarray, ...]:
+    """``T · p`` (or ``T⁻¹ · p``) for one constant rigid 4×4 ``T``."""
+    r, v = t[:3, :3], t[:3, 3]
+    if inverse:
+        q = [p[i] - v[i] for i in range(3)]
+        return tuple(r[0, i] * q[0] + r[1, i] * q[1] + r[2, i] * q[2] for i in range(3))
+    return tuple(r[i, 0] * p[0] + r[i, 1] * p[1] + r[i, 2] * p[2] + v[i] for i in range(3))
+
+
+def _small_error(cols: list[int | None], delta: np.ndarray, p: tuple[np.ndarray, ...], inverse: bool) -> tuple[np.ndarray, ...]:
+    """``E(δ) · p`` with ``E = Trans(ex, ey, ez)·Rx(ax)·Ry(ay)·Rz(az)`` (or its inverse); absent entries skipped."""
+    if not inverse:
+        for axis in (2, 1, 0):
+            if cols[3 + axis] is not None:
+                p = _rotate(axis, delta[:, cols[3 + axis]], p)
+        return tuple(p[i] + delta[:, cols[i]] if cols[i] is not None else p[i] for i in range(3))
+    p = tuple(p[i] - delta[:, cols[i]] if cols[i] is not None else p[i] for i in range(3))
+    for axis in (0, 1, 2):
+        if cols[3 + axis] is not None:
+            p = _rotate(axis, -delta[:, cols[3 + axis]], p)
+    return p
+
+
+def _joint_constants(joint: Joint, q: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    rx, ry, rz = joint.rotation
+    nominal = np.eye(4)
+    nominal[:3, :3] = (_rotations(2, np.array([rz])) @ _rotations(1, np.array([ry])) @ _rotations(0, np.array([rx])))[0, :3, :3]
+    nominal[:3, 3] = joint.translation
+    motion = np.eye(4)
+    if joint.type == "prismatic":
+        motion[:3, 3] = np.array(joint.axis) * q[joint.variable]
+    elif joint.type == "revolute":
+        motion = _axis_rotation(joint.axis, q[joint.variable])
+    return nominal, motion
+
+
+def array_points(model: ErrorModel, pose: Mapping[str, float] | np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Tool point in the part frame with the point carried as three (N,) arrays, shape (N, 3).
+
+    The second numpy baseline: no (N, 4, 4) stacks; every joint's
+    ``T_nom · E(δ_pos) · M(q) · E(δ_mot)`` is applied to the point directly (tool side),
+    or its inverse (part side), with per-sample sines and cosines of the error angles.
+    """
+    d = np.atleast_2d(np.asarray(delta, dtype=float))
+    q = dict(zip(model.variables, model.pose_vector(pose)))
+    index = {p: i for i, p in enumerate(model.parameters)}
+    part_path, tool_path = model.machine.chain(model.station)
+    n = d.shape[0]
+    p = tuple(np.full(n, float(c)) for c in model.station.tool_point)
+    for joint in reversed(tool_path):
+        nominal, motion = _joint_constants(joint, q)
+        p = _small_error(_slot_columns(joint, "mot", index), d, p, False)
+        p = _affine(motion, p)
+        p = _small_error(_slot_columns(joint, "pos", index), d, p, False)
+        p = _affine(nominal, p)
+    for joint in part_path:
+        nominal, motion = _joint_constants(joint, q)
+        p = _affine(nominal, p, inverse=True)
+        p = _small_error(_slot_columns(joint, "pos", index), d, p, True)
+        p = _affine(motion, p, inverse=True)
+        p = _small_error(_slot_columns(joint, "mot", index), d, p, True)
+    return np.stack(p, axis=1)
+
+
+def peak_figures(kernel: Any, fun: ca.Function, rate: float, threads: int) -> dict[str, Any]:
+    """Fraction of the floating-point peak the end-to-end kernel reaches, and how each figure was got.
+
+    flops per sample: the chain's additions, subtractions and multiplications counted from
+    the SX instruction list (:func:`allocator.compiled.soa.operation_counts`, plus the
+    2m − 1 of ‖e‖²), and with the 8 (sin) / 7 (cos) flops of the small-angle
+    polynomials. GHz: the ``cpu MHz`` line of /proc/cpuinfo (nominal; turbo not known
+    here). Flops per cycle per core: doubles per vector of the built instruction level
+    × 2 vector FMA pipes × 2 (an FMA is two flops), the conventional peak; the kernel
+    is compiled with ``-ffp-contract=off`` (no fused products, to match the VM bit for
+    bit), so its own ceiling is half of that.
+    """
+    from allocator.compiled import soa
+
+    ops = soa.operation_counts(fun)
+    ghz = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("cpu MHz"):
+                ghz = float(line.split(":", 1)[1]) / 1000.0
+                break
+    except (OSError, ValueError):
+        pass
+    width = {"-march=x86-64-v4": 8, "-march=x86-64-v3": 4}.get(kernel.march, 2)
+    flops_per_cycle = width * 2 * 2
+    with_poly = ops["flops"] + 8 * ops["sin"] + 7 * ops["cos"]
+    out: dict[str, Any] = {
+        "flops_per_sample_chain": ops["flops"], "flops_per_sample_with_sincos": with_poly,
+        "sin": ops["sin"], "cos": ops["cos"], "march": kernel.march, "lanes": kernel.lanes,
+        "ghz_nominal": ghz, "cores": threads, "flops_per_cycle_per_core": flops_per_cycle,
+        "method": ("flops/sample from the SX instruction list; GHz from /proc/cpuinfo 'cpu MHz'; "
+                   "flops/cycle = doubles per vector x 2 FMA pipes x 2"),
+    }
+    if ghz:
+        peak = threads * ghz * 1e9 * flops_per_cycle
+        out["peak_flops"] = peak
+        out["fraction_of_peak_chain"] = ops["flops"] * rate / peak
+        out["fraction_of_peak_with_sincos"] = with_poly * rate / peak
+    return out
+
+
 # ------------------------------------------------------------------------ a. Monte Carlo
 def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: int, repeats: int, seed: int = 0) -> dict[str, Any]:
     """Samples/s of the five Monte Carlo paths at the primary scheme's critical pose of station 1."""
@@ -242,6 +364,8 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
     exact = model.errors(np.broadcast_to(model.pose_vector(pose), (len(check), len(model.variables))), check)
     stacked = homogeneous_errors(model, pose, check)
     max_diff = float(np.max(np.abs(stacked - exact)))
+    arrays = array_points(model, pose, check) - array_points(model, pose, np.zeros((1, n_par)))[0]
+    max_diff_arrays = float(np.max(np.abs(arrays - exact)))
     kernel = montecarlo.kernel_for(machine, "1", pose)
     at_pose_vals = kernel.count(check, radius=RADIUS, return_values=True).values
     max_diff_kernel = float(np.max(np.abs(at_pose_vals - np.linalg.norm(exact, axis=1))))
@@ -261,6 +385,16 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
             hits += int(np.count_nonzero(np.einsum("ij,ij->i", e, e) <= r2))
         return hits
 
+    zero_point = array_points(model, pose, np.zeros((1, n_par)))[0]
+
+    def numpy_arrays() -> int:
+        hits, n = 0, sizes["ii_arrays"]
+        for first in range(0, n, STACK_CHUNK):
+            m = min(STACK_CHUNK, n - first)
+            e = array_points(model, pose, scale * rng.standard_normal((m, n_par))) - zero_point
+            hits += int(np.count_nonzero(np.einsum("ij,ij->i", e, e) <= r2))
+        return hits
+
     fun = model.at_pose(pose)
     maps: dict[int, ca.Function] = {}
 
@@ -276,6 +410,11 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
     def compiled_end_to_end() -> int:
         return kernel.sample(scale, radius=RADIUS, n_samples=sizes["iv"], seed=seed + 2).n_within
 
+    one_thread = MonteCarloKernel(fun, threads=1)
+
+    def compiled_one_thread() -> int:
+        return one_thread.sample(scale, radius=RADIUS, n_samples=sizes["iv_1"], seed=seed + 2).n_within
+
     predrawn = kernel.draw(scale, seed=seed + 3, stop=sizes["v"])
 
     def kernel_alone() -> int:
@@ -284,24 +423,38 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
     paths = [
         ("i", "Python loop, ErrorModel.error per sample", naive, 1),
         ("ii", f"numpy (N,4,4) stacks, {STACK_CHUNK}-sample chunks", numpy_stack, 1),
+        ("ii_arrays", f"numpy chain, point as three (N,) arrays, {STACK_CHUNK}-sample chunks, one thread",
+         numpy_arrays, min(repeats, 2)),
         ("iii", f"CasADi VM, Function.map on {VM_CHUNK}-sample chunks", vm_map, min(repeats, 2)),
         ("iv", "compiled kernel end to end (sample, draws in C)", compiled_end_to_end, repeats),
+        ("iv_1", "compiled kernel end to end, one thread", compiled_one_thread, repeats),
         ("v", "compiled kernel alone, pre-drawn delta (count)", kernel_alone, repeats),
     ]
     rows = []
     for key, label, run, reps in paths:
+        print(f"  {key} ...", file=sys.stderr, flush=True)
         rate, seconds, count = best_rate(run, sizes[key], reps)
         rows.append({"path": key, "label": label, "n_samples": sizes[key], "seconds": seconds,
                      "samples_per_s": rate, "fraction_within": count / sizes[key], "runs": reps})
     base = rows[0]["samples_per_s"]
     for row in rows:
         row["ratio_vs_i"] = row["samples_per_s"] / base
+    by = {r["path"]: r["samples_per_s"] for r in rows}
+    targets = {
+        "rate_all_cores": by["iv"], "target_rate": 3e7,
+        "per_core_vs_numpy_arrays": by["iv"] / threads / by["ii_arrays"],
+        "one_thread_vs_numpy_arrays": by["iv_1"] / by["ii_arrays"],
+        "per_core_vs_numpy_stacks": by["iv"] / threads / by["ii"], "target_per_core_ratio": 10.0,
+        "thread_scaling": by["iv"] / by["iv_1"],
+    }
     return {
         "station": "1", "pose": pose, "scheme": SCHEME, "radius_mm": RADIUS, "parameters": n_par,
         "exact_p": crit.probability, "threads": threads, "compiled": kernel.compiled,
         "stack_check": {"samples": sizes["check"], "max_abs_diff_mm": max_diff,
+                        "arrays_max_abs_diff_mm": max_diff_arrays,
                         "kernel_max_abs_diff_ev_mm": max_diff_kernel},
-        "paths": rows,
+        "kernel": {"lanes": kernel.lanes, "march": kernel.march},
+        "paths": rows, "targets": targets, "peak": peak_figures(kernel, fun, by["iv"], threads),
     }
 
 
@@ -429,13 +582,25 @@ def render(report: dict[str, Any]) -> str:
             f"scheme {a['scheme']}, r = {a['radius_mm']} mm, exact P = {a['exact_p']:.5f}, threads {a['threads']}, "
             f"compiled {a['compiled']}",
             f"   numpy 4x4 stacks vs ErrorModel.errors on {a['stack_check']['samples']} draws: max |diff| = "
-            f"{a['stack_check']['max_abs_diff_mm']:.2e} mm; kernel e_v vs exact: "
+            f"{a['stack_check']['max_abs_diff_mm']:.2e} mm; three arrays: {a['stack_check']['arrays_max_abs_diff_mm']:.2e} mm; "
+            "kernel e_v vs exact: "
             f"{a['stack_check']['kernel_max_abs_diff_ev_mm']:.2e} mm",
-            f"   {'path':5} {'samples/s':>12} {'x (i)':>9} {'N':>10} {'seconds':>9} {'P est.':>8}  description",
+            f"   {'path':9} {'samples/s':>12} {'x (i)':>9} {'N':>10} {'seconds':>9} {'P est.':>8}  description",
         ]
         for r in a["paths"]:
-            out.append(f"   {r['path']:5} {r['samples_per_s']:12.4g} {r['ratio_vs_i']:9.1f} {r['n_samples']:10d} "
+            out.append(f"   {r['path']:9} {r['samples_per_s']:12.4g} {r['ratio_vs_i']:9.1f} {r['n_samples']:10d} "
                        f"{r['seconds']:9.3f} {r['fraction_within']:8.4f}  {r['label']}")
+        t, pk = a["targets"], a["peak"]
+        out.append(f"   kernel: {a['kernel']['lanes']} lanes, {a['kernel']['march'] or 'default -march'}; "
+                   f"all cores {t['rate_all_cores']:.3g}/s (target {t['target_rate']:.0e}); per core / numpy arrays "
+                   f"{t['per_core_vs_numpy_arrays']:.1f}x (target {t['target_per_core_ratio']:.0f}x); one thread / "
+                   f"numpy arrays {t['one_thread_vs_numpy_arrays']:.1f}x; per core / 4x4 stacks "
+                   f"{t['per_core_vs_numpy_stacks']:.1f}x; {a['threads']} threads / one {t['thread_scaling']:.2f}x")
+        if "peak_flops" in pk:
+            out.append(f"   peak: {pk['flops_per_sample_chain']} flops/sample (chain; {pk['flops_per_sample_with_sincos']} "
+                       f"with the sin/cos polynomials) x rate / ({pk['cores']} cores x {pk['ghz_nominal']:.2f} GHz x "
+                       f"{pk['flops_per_cycle_per_core']} flops/cycle) = {100 * pk['fraction_of_peak_chain']:.1f} % "
+                       f"({100 * pk['fraction_of_peak_with_sincos']:.1f} %)")
         out.append("")
     b = report.get("exact_vs_mc")
     if b:
@@ -490,7 +655,8 @@ def render(report: dict[str, Any]) -> str:
 
 
 # ------------------------------------------------------------------------------ main
-SIZES_FULL = {"check": 20_000, "i": 2_000, "ii": 500_000, "iii": 500_000, "iv": 20_000_000, "v": 2_000_000}
+SIZES_FULL = {"check": 20_000, "i": 2_000, "ii": 500_000, "ii_arrays": 2_000_000, "iii": 500_000,
+              "iv": 40_000_000, "iv_1": 20_000_000, "v": 4_000_000}
 
 
 def main(argv: list[str] | None = None) -> int:
