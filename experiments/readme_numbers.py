@@ -188,7 +188,9 @@ def block_performance_mc() -> str:
     load = ", ".join(f"{x:g}" for x in b["load_before"])
     names = {"i": "naive Python loop, one `ErrorModel.error` call per sample",
              "ii": "numpy (N, 4, 4) homogeneous-matrix stacks", "iii": "CasADi VM, `Function.map` on chunks",
-             "iv": "compiled kernel, end to end (draws in C)", "v": "compiled kernel alone, pre-drawn δ"}
+             "ii_arrays": "numpy chain, the point as three (N,) arrays (one thread)",
+             "iv": "compiled kernel, end to end (draws in C)", "iv_1": "compiled kernel, end to end, one thread",
+             "v": "compiled kernel alone, pre-drawn δ"}
     lines = [
         f"Recorded by `python experiments/benchmark.py` ({b['machine']['cores']}-core {b['machine']['cpu']}, Python "
         f"{b['machine']['python']}, numpy {b['machine']['numpy']}, CasADi {b['machine']['casadi']}; load average "
@@ -200,6 +202,23 @@ def block_performance_mc() -> str:
     ]
     for p in mc["paths"]:
         lines.append(f"| {names.get(p['path'], p['label'])} | {_sci(p['samples_per_s'])} | {p['ratio_vs_i']:.0f} |")
+    t, pk, kern = mc.get("targets"), mc.get("peak", {}), mc.get("kernel", {})
+    if t:
+        lines += [
+            "",
+            f"The kernel evaluates {kern['lanes']} samples per vector instruction (built with "
+            f"`{kern['march'] or 'the compiler default'}`). Per core it runs "
+            f"{t['per_core_vs_numpy_arrays']:.1f}× the three-array numpy chain and "
+            f"{t['per_core_vs_numpy_stacks']:.0f}× the 4×4 stacks (one thread: {t['one_thread_vs_numpy_arrays']:.1f}× "
+            f"the numpy chain; {mc['threads']} threads: {t['thread_scaling']:.2f}× one thread).",
+        ]
+        if "peak_flops" in pk:
+            lines[-1] += (
+                f" At {pk['flops_per_sample_chain']} flops per sample of the chain ({pk['flops_per_sample_with_sincos']} "
+                f"with the small-angle sin/cos polynomials) it reaches {100 * pk['fraction_of_peak_chain']:.1f} % "
+                f"({100 * pk['fraction_of_peak_with_sincos']:.1f} %) of the {pk['cores']} cores' peak "
+                f"({pk['ghz_nominal']:.1f} GHz × {pk['flops_per_cycle_per_core']} flops per cycle)."
+            )
     ex = b["exact_vs_mc"]
     row = ex["rows"][0]
     lines += [

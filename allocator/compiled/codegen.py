@@ -16,13 +16,16 @@ long long first, long long last)``
 
 ``long long alc_mc(...)`` and ``int alc_draw(...)``
     The Monte Carlo kernel (only for one vector input and one output, see
-    :mod:`allocator.compiled.mc_kernel`).
+    :mod:`allocator.compiled.mc_kernel`). For SX functions (or MX ones that
+    expand) it is written from the instruction list over lane blocks of samples
+    (:mod:`allocator.compiled.soa`); otherwise it calls CasADi's C once per sample.
 
 The shared library is compiled with ``-O3 -fPIC -shared -fvisibility=hidden
 -ffp-contract=off -fno-math-errno`` (no ``-ffast-math``: the results match the
 CasADi virtual machine to rounding, and ``-fno-math-errno`` changes no value;
 hidden visibility lets the CasADi entry point be inlined into the drivers,
-which alone are exported) and cached in
+which alone are exported), plus the ``-march`` level this CPU supports
+(:func:`target_flags`; dropped again if the compiler refuses it), and cached in
 :func:`cache_directory` under a name keyed by the SHA-256 of the source, the
 compiler command, its version and the flags. It is written to a temporary
 file and moved into place with :func:`os.replace`, so a concurrent process sees

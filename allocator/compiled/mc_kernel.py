@@ -4,7 +4,10 @@ For one station at a fixed pose the error is ``e = f(δ)``, a CasADi Function of
 the ``n`` error parameters only. The kernel draws ``δ``, evaluates ``f`` exactly
 (the nonlinear chain, in generated C) and counts ``‖e‖ ≤ r``, in chunks spread
 over threads, so that neither memory nor the result depends on the number of
-samples per chunk or on the thread count.
+samples per chunk or on the thread count. The generated C runs blocks of
+:attr:`MonteCarloKernel.lanes` samples per vector instruction
+(:mod:`allocator.compiled.soa`); a sample's draws and ‖e‖ do not depend on the
+block it falls in.
 
 Distributions, per parameter ``k`` with ``scale[k] = s_k``:
 
