@@ -230,6 +230,17 @@ def homogeneous_errors(model: ErrorModel, pose: Mapping[str, float] | np.ndarray
     return homogeneous_points(model, pose, d) - homogeneous_points(model, pose, np.zeros((1, d.shape[1])))[0]
 
 
+def _best_rate_and_cpu(run: Callable[[], int], n: int, repeats: int) -> tuple[float, float, int, float]:
+    """Best samples/s over ``repeats`` runs, its time, its count, and the least process CPU time of a run."""
+    best_t, best_cpu, count = float("inf"), float("inf"), 0
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        count = run()
+        best_t = min(best_t, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return n / best_t, best_t, count, best_cpu
+
+
 # ------------------------------------------------- numpy three-array chain baseline
 def _rotate(axis: int, angle: np.ndarray, p: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """``R_axis(angle) · p`` for per-sample angles, the point as three (N,) arrays (signs as in :func:`_rotations`)."""
@@ -433,14 +444,22 @@ def bench_monte_carlo(machine: Machine, sizes: Mapping[str, int], *, threads: in
     rows = []
     for key, label, run, reps in paths:
         print(f"  {key} ...", file=sys.stderr, flush=True)
-        rate, seconds, count = best_rate(run, sizes[key], reps)
+        rate, seconds, count, cpu_seconds = _best_rate_and_cpu(run, sizes[key], reps)
         rows.append({"path": key, "label": label, "n_samples": sizes[key], "seconds": seconds,
-                     "samples_per_s": rate, "fraction_within": count / sizes[key], "runs": reps})
+                     "samples_per_s": rate, "cpu_seconds": cpu_seconds,
+                     "samples_per_cpu_s": sizes[key] / cpu_seconds if cpu_seconds > 0 else None,
+                     "fraction_within": count / sizes[key], "runs": reps})
     base = rows[0]["samples_per_s"]
     for row in rows:
         row["ratio_vs_i"] = row["samples_per_s"] / base
     by = {r["path"]: r["samples_per_s"] for r in rows}
+    cpu = {r["path"]: r["samples_per_cpu_s"] for r in rows}
     targets = {
+        # Per CPU-second of this process: what each path does with a core it has to itself
+        # (a loaded machine lengthens wall time, much less the CPU time of the work).
+        "per_cpu_s_kernel": cpu["iv"], "per_cpu_s_numpy_arrays": cpu["ii_arrays"],
+        "per_cpu_s_ratio": cpu["iv"] / cpu["ii_arrays"],
+        "projected_rate_all_cores": cpu["iv"] * threads,
         "rate_all_cores": by["iv"], "target_rate": 3e7,
         "per_core_vs_numpy_arrays": by["iv"] / threads / by["ii_arrays"],
         "one_thread_vs_numpy_arrays": by["iv_1"] / by["ii_arrays"],
@@ -596,6 +615,8 @@ def render(report: dict[str, Any]) -> str:
                    f"{t['per_core_vs_numpy_arrays']:.1f}x (target {t['target_per_core_ratio']:.0f}x); one thread / "
                    f"numpy arrays {t['one_thread_vs_numpy_arrays']:.1f}x; per core / 4x4 stacks "
                    f"{t['per_core_vs_numpy_stacks']:.1f}x; {a['threads']} threads / one {t['thread_scaling']:.2f}x")
+        out.append(f"   per CPU-second: kernel {t['per_cpu_s_kernel']:.3g}, numpy arrays {t['per_cpu_s_numpy_arrays']:.3g} "
+                   f"({t['per_cpu_s_ratio']:.1f}x); projected on {a['threads']} idle cores {t['projected_rate_all_cores']:.3g}/s")
         if "peak_flops" in pk:
             out.append(f"   peak: {pk['flops_per_sample_chain']} flops/sample (chain; {pk['flops_per_sample_with_sincos']} "
                        f"with the sin/cos polynomials) x rate / ({pk['cores']} cores x {pk['ghz_nominal']:.2f} GHz x "

@@ -32,7 +32,7 @@ ulp of ``r²``.
 
 The counter-based draws of :mod:`allocator.compiled.rng` are vectorised too:
 SplitMix64 words, the ziggurat's table look-ups and its first-word acceptance
-for all lanes at once, with the rare rejections (about 1 %) finished lane by
+for all lanes at once, with the rare rejections (1.5 % of slots) finished lane by
 lane by the scalar routine, so the numbers are the same as the scalar stream.
 
 :func:`lane_program` returns ``None`` for functions it cannot write (MX
@@ -240,7 +240,7 @@ static inline alc_v alc_vcos(alc_v x) {{
 
 /* The counter-based stream of rng.py for the ALC_NP x ALC_L slots of one block, written
    as one flat loop for the compiler's vectoriser (entry j = k * ALC_L + l is parameter k
-   of lane l); rejected slots (about 1 %) are finished by the scalar routine, so every
+   of lane l); rejected slots (1.5 %) are finished by the scalar routine, so every
    number equals alc_rng_normal's / alc_rng_uniform's. */
 typedef union {{ double d; uint64_t u; }} alc_bits;
 #define ALC_NREJ ((ALC_NP * ALC_L + 7) / 8 * 8)
@@ -274,7 +274,7 @@ static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double
       any |= r;
       out[j] = scale[k] * x.d;
     }}
-    /* About one slot in 80 is rejected: find them eight flags at a time, so that the
+    /* About one slot in 67 (1.5 %) is rejected: find them eight flags at a time, so that the
        scan costs 1/8 of the branches (and their mispredictions) of a plain loop. */
     if (any)
       for (j = 0; j < ALC_NREJ; j += 8) {{
