@@ -212,13 +212,25 @@ def block_performance_mc() -> str:
             f"{t['per_core_vs_numpy_stacks']:.0f}× the 4×4 stacks (one thread: {t['one_thread_vs_numpy_arrays']:.1f}× "
             f"the numpy chain; {mc['threads']} threads: {t['thread_scaling']:.2f}× one thread).",
         ]
+        if "per_cpu_s_kernel" in t:
+            lines[-1] += (
+                f" Per CPU-second of the process, which a loaded machine stretches far less than wall time, the "
+                f"kernel runs {_sci(t['per_cpu_s_kernel'])} samples and the numpy chain {_sci(t['per_cpu_s_numpy_arrays'])} "
+                f"({t['per_cpu_s_ratio']:.1f}×); on {mc['threads']} idle cores that projects to "
+                f"{_sci(t['projected_rate_all_cores'])} samples/s (issue-12 targets: {_sci(t['target_rate'], 1)} samples/s "
+                f"and {t['target_per_core_ratio']:.0f}× per core)."
+            )
         if "peak_flops" in pk:
             lines[-1] += (
                 f" At {pk['flops_per_sample_chain']} flops per sample of the chain ({pk['flops_per_sample_with_sincos']} "
                 f"with the small-angle sin/cos polynomials) it reaches {100 * pk['fraction_of_peak_chain']:.1f} % "
                 f"({100 * pk['fraction_of_peak_with_sincos']:.1f} %) of the {pk['cores']} cores' peak "
-                f"({pk['ghz_nominal']:.1f} GHz × {pk['flops_per_cycle_per_core']} flops per cycle)."
+                f"({pk['ghz_nominal']:.1f} GHz × {pk['flops_per_cycle_per_core']} flops per cycle)"
             )
+            if "projected_rate_all_cores" in t:
+                lines[-1] += (f", {100 * pk['flops_per_sample_chain'] * t['projected_rate_all_cores'] / pk['peak_flops']:.1f} % "
+                              "at the projected rate")
+            lines[-1] += "."
     ex = b["exact_vs_mc"]
     row = ex["rows"][0]
     lines += [
