@@ -295,3 +295,27 @@ def test_operation_counts_of_the_reference_chain():
     assert counts["flops"] == arithmetic + 2 * 3 - 1
     assert counts["sin"] == ids.count(ca.OP_SIN) and counts["cos"] == ids.count(ca.OP_COS)
     assert counts["instructions"] == len(ids)
+
+
+@needs_cc
+def test_compiler_refusing_march_is_asked_again_without_it(tmp_path, monkeypatch, cache):
+    fun, scale = _case("small")
+    want = MonteCarloKernel(fun, cache_dir=cache).sample(scale, radius=0.05, n_samples=20_001, seed=3,
+                                                        return_values=True)
+    real = codegen.find_compiler()[0]
+    wrapper = tmp_path / "old-cc"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        'for a in "$@"; do case "$a" in -march=*) echo "error: bad value for -march" >&2; exit 1;; esac; done\n'
+        f'exec {" ".join(real)} "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("CC", str(wrapper))
+    monkeypatch.setenv("ALLOCATOR_MARCH", "x86-64-v3")
+    before = codegen.compile_count()
+    kernel = MonteCarloKernel(fun, cache_dir=tmp_path / "cache")
+    assert kernel.compiled and kernel.march == "" and kernel.lanes == soa.LANES[0]
+    assert codegen.compile_count() == before + 2  # refused with the flag, built without
+    got = kernel.sample(scale, radius=0.05, n_samples=20_001, seed=3, return_values=True)
+    np.testing.assert_array_equal(got.values, want.values)
+    assert got.n_within == want.n_within
