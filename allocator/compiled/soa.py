@@ -18,14 +18,15 @@ deliberate change:
 (2·10⁻³ rad) are evaluated by their Taylor polynomials up to ``x⁷`` and ``x⁶``
 (Horner form, ``x + x·x²·(−1/6 + x²·(1/120 − x²/5040))`` and
 ``1 + x²·(−1/2 + x²·(1/24 − x²/720))``). The truncation error is below
-``x⁹/9! ≤ 1.5·10⁻²⁹`` (sin, relative ``x⁸/9! ≤ 7·10⁻²⁸``) and ``x⁸/8! ≤ 6.4·10⁻²⁷``
-(cos), and the correction term is at most 6.7·10⁻⁷ of the leading term, so its
-rounding error is that fraction of an ulp: the only rounding that matters is
-the final addition. The result is therefore the correctly rounded value
+``x⁹/9! ≤ 1.5·10⁻³⁰`` (sin, relative ``x⁸/9! ≤ 7.1·10⁻²⁸``) and ``x⁸/8! ≤ 6.4·10⁻²⁷``
+(cos), and the correction term is at most 6.7·10⁻⁷ (sin) or 2·10⁻⁶ (cos) of the
+leading term, so its rounding error is that fraction of an ulp: the only
+rounding that matters is the final addition (sin also copies the sign of x, so
+that sin(−0) = −0). The result is therefore the correctly rounded value
 except when the exact value lies within ~10⁻⁶ ulp of a rounding midpoint;
 against glibc (itself correct to < 1 ulp, correctly rounded in practice)
-the two differ by at most 1 ulp, and ``tests/test_compiled_soa.py`` measures
-how often they differ at all. Arguments beyond the threshold (or NaN/inf)
+the two differ by at most 1 ulp, and ``tests/test_compiled_soa.py`` bounds
+how often they differ at all (on 10⁶ uniform arguments here: never). Arguments beyond the threshold (or NaN/inf)
 take the exact libm ``sin``/``cos`` lane by lane. A Monte Carlo count can
 then differ from the VM's only for a sample whose ``‖e‖²`` lies within a few
 ulp of ``r²``.
