@@ -81,10 +81,11 @@ from .kinematics.errormodel import ErrorModel, error_model  # noqa: E402
 from .model import Machine, load_model, machine_from_dict  # noqa: E402
 from .model.tolerances import budget_vector, sigmas, tolerance_bands  # noqa: E402
 from .synthesis import critical_pose, probability  # noqa: E402
+from .synthesis.certificate import certify  # noqa: E402
 
 __all__ = [
     "AllocatorError", "ErrorModel", "InfeasibleError", "Machine", "ModelError", "SolverError", "StandardsError",
-    "allocate", "budget_vector", "critical_pose", "error_model", "load_model", "machine_from_dict", "probability",
+    "allocate", "budget_vector", "certify", "critical_pose", "error_model", "load_model", "machine_from_dict", "probability",
     "sigmas", "tolerance_bands",
 ]
 __version__ = "0.1.0"

@@ -2,6 +2,8 @@
 
 * :mod:`allocator.synthesis.exact` — exact first-order probability, covariance, critical pose.
 * :mod:`allocator.synthesis.montecarlo` — Monte Carlo on the nonlinear chain.
+* :mod:`allocator.synthesis.certificate` — a branch-and-bound proof of P ≥ target over the
+  whole continuous workspace (:func:`allocator.certify`).
 * :mod:`allocator.synthesis.orientation` — P(tool-axis deviation ≤ θ), the joint probability
   with e_v by Monte Carlo, its Gaussian-correlation lower bound and the pose minimising it.
 
