@@ -25,6 +25,7 @@ from allocator.model.tolerances import component_bands
 from allocator.kinematics.errormodel import error_model
 from allocator.synthesis import orientation
 from allocator.synthesis.orientation import check_angle_limit
+from allocator.synthesis.certificate import Certificate, certify as certify_workspace
 
 Constraint = tuple[str, dict[str, float]]
 
@@ -68,6 +69,7 @@ def build_problem(
     radius: float,
     grades: Mapping[str, Sequence[int]] | None = None,
     angle_limit: float | None = None,
+    groups: Sequence[int] | None = None,
 ) -> AllocationProblem:
     """The abstract allocation problem of ``machine`` at the given (station, pose) pairs.
 
@@ -83,6 +85,11 @@ def build_problem(
         the problem's radius), grouped with the position constraint of the same station and
         pose: the pair must hold jointly through the product ``P_pos · P_tilt``, a lower
         bound of the joint probability (Gaussian correlation inequality).
+    groups
+        One label per constraint (not with ``angle_limit``): constraints with the same label
+        must hold jointly through the product of their probabilities (the machine-yield
+        bound of :func:`allocate` with ``yield_target``). Their names get a ``#group``
+        suffix, so one (station, pose) may sit in several groups.
     """
     if not constraints:
         raise AllocatorError("allocation: no constraints; allowed: at least one (station, pose)")
@@ -123,6 +130,11 @@ def build_problem(
     if theta is not None:
         labels += [TILT_PREFIX + name for name in labels]
         extra["groups"] = tuple(range(m)) * 2
+    elif groups is not None:
+        if len(groups) != m:
+            raise AllocatorError(f"build_problem: {len(groups)} group labels; allowed: one per constraint ({m})")
+        labels = [f"{name} #{int(g)}" for name, g in zip(labels, groups)]
+        extra["groups"] = tuple(int(g) for g in groups)
     return AllocationProblem(
         parameters=parameters, components=names, grades=tuple(cand[c] for c in names),
         variances=tuple(variances), costs=tuple(costs), fixed_variance=np.zeros(len(parameters)),
@@ -150,6 +162,11 @@ class Design:
     """Limit on the tool-axis deviation (rad), or None for position alone."""
     joint_monte_carlo: orientation.JointEstimate | None = None
     """With an angle limit: P(e_v ≤ r and deviation ≤ θ) by Monte Carlo at the critical pose."""
+    certificate: Certificate | None = None
+    """With ``certify=True``: the workspace certificate of the final grades."""
+    machine_yield: dict | None = None
+    """With ``yield_target``: the bound Π P_i, each station's P at its worst pose, the Monte
+    Carlo yield at those poses and the per-station optimum it is compared with."""
 
     @property
     def p_tilt(self) -> float | None:
@@ -192,7 +209,9 @@ class Design:
             "pose_rounds": self.pose_rounds, "solve_time_s": self.solve_time_s, "exact_time_s": self.exact_time_s,
             "allocation": self.allocation.to_dict(), "relaxation": self.relaxation,
             "comparisons": self.comparisons,
-        } | ({} if self.angle_limit is None else {
+        } | ({} if self.certificate is None else {"certificate": self.certificate.to_dict()}) | (
+            {} if self.machine_yield is None else {"machine_yield": self.machine_yield}) | (
+            {} if self.angle_limit is None else {
             "angle_limit": self.angle_limit, "p_tilt": self.p_tilt, "joint_bound": self.joint_bound,
             "joint_monte_carlo": self.joint_monte_carlo.to_dict() if self.joint_monte_carlo else None,
         })
@@ -217,6 +236,9 @@ def allocate(
     grid: Any = None,
     angle_limit: float | None = None,
     progress: Callable[[dict], None] | None = None,
+    certify: bool = False,
+    certify_boxes: int = 200_000,
+    yield_target: float | None = None,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -246,6 +268,18 @@ def allocate(
         minimises that product, and the Monte Carlo check estimates the joint probability.
     progress
         Called with the search state after every master solve (plus ``"pose_round"``).
+    certify
+        After the pose search passes, prove the target on the whole continuous workspace of
+        the chosen stations (:func:`allocator.certify`, at most ``certify_boxes`` boxes); a
+        pose where it fails joins the constraints and the problem is solved again.
+    yield_target
+        Instead of ``target`` per station: the least-cost grades whose machine-yield bound
+        ``Π_i P_i`` (each chosen station — default every one — at its own worst pose) is at
+        least ``yield_target``. By the Gaussian correlation inequality the bound is below
+        the probability that every station is within ``radius`` at once (one error draw),
+        at those poses and at any single pose. Each round adds one group: the worst poses
+        of the last grades. The result reports the Monte Carlo yield at those poses and the
+        extra cost over the per-station optimum (every station ``P ≥ yield_target``).
 
     Notes
     -----
@@ -257,6 +291,15 @@ def allocate(
     start = time.perf_counter()
     theta = None if angle_limit is None else check_angle_limit(angle_limit)
     reference = reference or next(iter(machine.schemes))
+    if yield_target is not None:
+        return _allocate_yield(machine, yield_target=yield_target, radius=radius, stations=stations, grades=grades,
+                               reference=reference, solver=solver, time_limit=time_limit, mc_samples=mc_samples,
+                               seed=seed, with_relaxation=with_relaxation, max_rounds=max_rounds, grid=grid,
+                               progress=progress, refused={"poses": poses, "angle_limit": angle_limit,
+                                                           "certify": certify or None})
+    if certify and (theta is not None or poses is not None):
+        raise AllocatorError("allocate: certify with " + ("an angle limit" if theta is not None else "a pose list")
+                             + "; allowed: certify alone, which covers P(e_v <= r) over the whole workspace")
 
     def critical(grades_, stations_=None):
         """The worst pose of what the target binds: P_pos alone, or the joint bound."""
@@ -284,6 +327,7 @@ def allocate(
 
     rounds = 0
     exact_time = 0.0
+    cert: Certificate | None = None
     # Cuts carry over between pose rounds: the constraint set only grows.
     pool = SearchPool()
     while True:
@@ -296,9 +340,21 @@ def allocate(
         if poses is not None:
             break  # a user's pose list defines the problem: no workspace search
         crit = critical(result.grades, chosen)
-        if value(crit) >= target - 1e-12 or rounds >= max_rounds:
+        if rounds >= max_rounds:
             break
-        constraints.append((crit.station, crit.pose))
+        if value(crit) < target - 1e-12:
+            constraints.append((crit.station, crit.pose))
+            continue
+        if certify:
+            cert = certify_workspace(machine, result.grades, radius=radius, target=target, stations=chosen,
+                                     max_boxes=certify_boxes, stop_at_target=True)
+            if cert.status == "refuted":
+                constraints.append((cert.worst_station, cert.worst_pose))
+                continue
+        break
+    if certify and (cert is None or cert.grades != result.grades):
+        cert = certify_workspace(machine, result.grades, radius=radius, target=target, stations=chosen,
+                                 max_boxes=certify_boxes, stop_at_target=True)
     if poses is not None:
         # With a user's pose list the constraint set is the definition of the problem.
         names = [_label(st, p) for st, p in constraints]
@@ -326,7 +382,88 @@ def allocate(
         rel = relax(problem, discrete=result)
         relaxation = rel.to_dict() if hasattr(rel, "to_dict") else dict(rel.__dict__)
     return Design(result, constraints, crit, rounds, mc, relaxation, time.perf_counter() - start, exact_time,
-                  angle_limit=theta, joint_monte_carlo=joint_mc)
+                  angle_limit=theta, joint_monte_carlo=joint_mc, certificate=cert)
+
+
+def yield_bound(
+    machine: Machine, grades, *, radius: float = synthesis.DEFAULT_RADIUS,
+    stations: Sequence[str | int] | None = None, grid: Any = None,
+) -> dict:
+    """The machine-yield lower bound ``Π_i P_i``, each chosen station at its own worst pose.
+
+    For centred Gaussian errors and symmetric convex events ``{‖J_i δ‖ ≤ r}`` the Gaussian
+    correlation inequality (Royen 2014) gives ``P(∩_i) ≥ Π_i P_i``; with each ``P_i`` the
+    minimum over the station's workspace (:func:`synthesis.critical_pose`), the product is
+    also below the yield at every single pose.
+
+    Returns
+    -------
+    dict
+        ``bound``, and ``per_station``: name → ``{"probability", "pose"}``.
+    """
+    chosen = [s.name for s in machine.stations] if stations is None else [machine.station(s).name for s in stations]
+    crit = synthesis.critical_pose(machine, grades, radius=radius, stations=chosen, grid=grid)
+    per = {s: {"probability": float(crit.per_station[s]["probability"]), "pose": dict(crit.per_station[s]["pose"])}
+           for s in chosen}
+    return {"bound": float(np.prod([v["probability"] for v in per.values()])), "per_station": per}
+
+
+def _allocate_yield(machine: Machine, *, yield_target: float, radius: float, stations, grades, reference: str,
+                    solver: str, time_limit: float, mc_samples: int, seed: int, with_relaxation: bool,
+                    max_rounds: int, grid: Any, progress, refused: Mapping[str, Any]) -> Design:
+    """:func:`allocate` with ``yield_target``: one group of stations per round, joined by their product."""
+    start = time.perf_counter()
+    given = [k for k, v in refused.items() if v is not None]
+    if given:
+        raise AllocatorError(f"allocate: yield_target with {', '.join(given)}; allowed: yield_target with stations, "
+                             "grades, reference and the solver options (the bound takes every station's worst pose)")
+    if not (isinstance(yield_target, (int, float)) and 0 < yield_target < 1):
+        raise AllocatorError(f"yield_target: found {yield_target!r}; allowed: a probability strictly between 0 and 1")
+    chosen = [s.name for s in machine.stations] if stations is None else [machine.station(s).name for s in stations]
+    ref = yield_bound(machine, reference, radius=radius, stations=chosen, grid=grid)
+    constraints: list[Constraint] = [(s, ref["per_station"][s]["pose"]) for s in chosen]
+    labels = [0] * len(chosen)
+    pool = SearchPool()
+    rounds, exact_time = 0, 0.0
+    while True:
+        rounds += 1
+        problem = build_problem(machine, constraints, target=yield_target, radius=radius, grades=grades, groups=labels)
+        step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
+        result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
+        exact_time += result.solve_time_s
+        got = yield_bound(machine, result.grades, radius=radius, stations=chosen, grid=grid)
+        if got["bound"] >= yield_target - 1e-12 or rounds >= max_rounds:
+            break
+        group = max(labels) + 1
+        constraints += [(s, got["per_station"][s]["pose"]) for s in chosen]
+        labels += [group] * len(chosen)
+    worst = min(chosen, key=lambda s: got["per_station"][s]["probability"])
+    crit = synthesis.CriticalPose(worst, got["per_station"][worst]["pose"], got["per_station"][worst]["probability"],
+                                  radius, result.grades, got["per_station"])
+    data: dict[str, Any] = {"target": float(yield_target), "stations": chosen, **got}
+    if mc_samples:
+        data["monte_carlo"] = montecarlo.machine_yield(
+            machine, result.grades, poses={s: got["per_station"][s]["pose"] for s in chosen}, radius=radius,
+            samples=mc_samples, seed=seed)
+    # The per-station optimum: every chosen station at P >= yield_target on its own.
+    per_station = allocate(machine, target=yield_target, radius=radius, stations=chosen, robust=True, grades=grades,
+                           reference=reference, solver=solver, time_limit=time_limit, mc_samples=0, seed=seed,
+                           with_relaxation=False, max_rounds=max_rounds, grid=grid)
+    ps_bound = yield_bound(machine, per_station.grades, radius=radius, stations=chosen, grid=grid)
+    data["per_station_optimum"] = {"grades": per_station.grades, "cost": per_station.cost,
+                                   "probability": per_station.probability, "optimal": per_station.optimal,
+                                   "bound": ps_bound["bound"]}
+    if mc_samples:
+        data["per_station_optimum"]["monte_carlo"] = montecarlo.machine_yield(
+            machine, per_station.grades, poses={s: ps_bound["per_station"][s]["pose"] for s in chosen},
+            radius=radius, samples=mc_samples, seed=seed)
+    data["extra_cost"] = result.cost - per_station.cost
+    relaxation = None
+    if with_relaxation:
+        rel = relax(problem, discrete=result)
+        relaxation = rel.to_dict() if hasattr(rel, "to_dict") else dict(rel.__dict__)
+    return Design(result, constraints, crit, rounds, None, relaxation, time.perf_counter() - start, exact_time,
+                  machine_yield=data)
 
 
 def missing_cost_models(machine: Machine) -> list[str]:

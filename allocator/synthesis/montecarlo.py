@@ -219,30 +219,66 @@ def machine_yield(
     machine: Machine,
     grades: str | Mapping[str, int],
     *,
-    pose: Mapping[str, float],
+    pose: Mapping[str, float] | None = None,
+    poses: Mapping[str, Mapping[str, float]] | None = None,
+    stations: "list[str | int] | None" = None,
     radius: float = 0.05,
     samples: int = 200_000,
     seed: int = 0,
     distribution: str = "normal",
     chunk: int = 1 << 15,
 ) -> dict:
-    """P(every station within r at once) at one pose, by Monte Carlo on the nonlinear chains.
+    """P(every chosen station within r at once), by Monte Carlo on the nonlinear chains.
 
     All stations share one draw of the machine's error parameters (the shared slides
     move every station together), so this is the yield of the whole machine, not a
-    product of per-station probabilities. Returns ``p``, ``ci``, ``samples``, ``seed``
-    and the per-station fractions of the same draws.
+    product of per-station probabilities.
+
+    Parameters
+    ----------
+    pose
+        One pose (model units) for every station, or
+    poses
+        a pose per station name (each station at its own pose, still one shared draw);
+        exactly one of the two.
+    stations
+        Stations counted (default: every station, or the keys of ``poses``).
+    samples, seed
+        Draws and seed; the same seed gives the same numbers.
+
+    Returns
+    -------
+    dict
+        ``p``, ``ci`` (Wilson 95 %), ``ci999`` (Wilson 99.9 %), ``samples``, ``seed``, the
+        pose(s) and the per-station fractions of the same draws.
     """
+    if (pose is None) == (poses is None):
+        raise AllocatorError("machine_yield: give exactly one of pose (every station) or poses (one per station)")
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
     assignment = resolve_grades(machine, grades)
     sc = scales(machine, assignment, distribution)
     params = [p for p in machine.parameters if p in sc]
     scale = np.array([sc[p] for p in params])
     col = {p: i for i, p in enumerate(params)}
-    stations = [s.name for s in machine.stations]
-    kernels = {s: kernel_for(machine, s, pose) for s in stations}
-    cols = {s: np.array([col[p] for p in error_model(machine, s).parameters]) for s in stations}
+    if stations is not None:
+        names = [machine.station(s).name for s in stations]
+    elif poses is not None:
+        names = [machine.station(s).name for s in poses]
+    else:
+        names = [s.name for s in machine.stations]
+    if poses is not None:
+        by_name = {machine.station(s).name: dict(p) for s, p in poses.items()}
+        missing = [s for s in names if s not in by_name]
+        if missing:
+            raise AllocatorError(f"machine_yield: no pose for station(s) {', '.join(missing)}; allowed: one per station")
+        where = {s: by_name[s] for s in names}
+    else:
+        where = {s: dict(pose) for s in names}
+    kernels = {s: kernel_for(machine, s, where[s]) for s in names}
+    cols = {s: np.array([col[p] for p in error_model(machine, s).parameters]) for s in names}
     gen = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed))))
-    all_in, per = 0, {s: 0 for s in stations}
+    all_in, per = 0, {s: 0 for s in names}
     done = 0
     while done < samples:
         m = min(chunk, samples - done)
@@ -251,7 +287,7 @@ def machine_yield(
         else:
             d = gen.uniform(-1.0, 1.0, (m, len(params))) * scale
         ok = np.ones(m, dtype=bool)
-        for s in stations:
+        for s in names:
             ev = kernels[s].count(np.ascontiguousarray(d[:, cols[s]]), radius=radius, return_values=True).values
             inside = ev <= radius
             per[s] += int(inside.sum())
@@ -259,5 +295,11 @@ def machine_yield(
         all_in += int(ok.sum())
         done += m
     lo, hi = wilson_interval(all_in, samples)
-    return {"p": all_in / samples, "ci": [float(lo), float(hi)], "samples": int(samples), "seed": int(seed),
-            "pose": dict(pose), "per_station": {s: v / samples for s, v in per.items()}}
+    lo3, hi3 = wilson_interval(all_in, samples, confidence=0.999)
+    out = {"p": all_in / samples, "ci": [float(lo), float(hi)], "ci999": [float(lo3), float(hi3)],
+           "samples": int(samples), "seed": int(seed), "per_station": {s: v / samples for s, v in per.items()}}
+    if pose is not None:
+        out["pose"] = dict(pose)
+    else:
+        out["poses"] = where
+    return out
