@@ -16,12 +16,13 @@ EPILOG = """examples:
   allocator sensitivity shoe_last --out out/
   allocator simulate shoe_last --scheme way2 --method all
   allocator allocate shoe_last --target 0.667 --radius 0.05
+  allocator certify shoe_last --scheme primary --target 0.6
   allocator report vmc_3axis --out out/vmc    the whole study of any model
 """
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import allocation_cmd, analysis_cmd, check_cmd, report_cmd, reproduce_cmd, simulate_cmd
+    from . import allocation_cmd, analysis_cmd, certify_cmd, check_cmd, report_cmd, reproduce_cmd, simulate_cmd
 
     parser = argparse.ArgumentParser(
         prog="allocator",
@@ -30,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in (check_cmd, analysis_cmd, simulate_cmd, allocation_cmd, report_cmd, reproduce_cmd):
+    for module in (check_cmd, analysis_cmd, simulate_cmd, certify_cmd, allocation_cmd, report_cmd, reproduce_cmd):
         module.register(sub)
     return parser
 

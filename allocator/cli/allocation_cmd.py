@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target", type=float, default=0.667, help="required P(e_v <= r) (default 0.667)")
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples for the check (0: skip)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--certify", action="store_true",
+                   help="grow the constraint poses until a workspace certificate proves the target (see `allocator certify`)")
+    p.add_argument("--yield-target", type=float, metavar="P",
+                   help="instead of --target per station: least-cost grades whose machine-yield bound, the product of "
+                   "every chosen station's P at its worst pose (Gaussian correlation inequality), is >= P")
     _add_common(p)
     p.set_defaults(func=run_allocate)
 
@@ -91,10 +96,13 @@ def run_allocate(args: argparse.Namespace) -> int:
         raise AllocatorError(f"--target: found {args.target}; allowed: a probability strictly between 0 and 1")
     grid = parse_grid(args.grid, machine)
     theta = angle_limit_from_args(args)
+    if args.yield_target is not None:
+        return _run_yield(args, machine, grid, theta)
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=args.station, poses=_poses(args),
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
         mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta, progress=_Progress("allocate"),
+        certify=args.certify,
     )
     res.comparisons = design.compare_schemes(machine, res, args.radius, grid)
     data = res.to_dict()
@@ -123,6 +131,10 @@ def run_allocate(args: argparse.Namespace) -> int:
         jm = res.joint_monte_carlo
         lines.append(f"  joint Monte Carlo (nonlinear, {jm.samples:,d} samples, seed {jm.seed}): P(e_v <= r and deviation <= theta) {jm.p:.4f} "
                      f"[{jm.ci[0]:.4f}, {jm.ci[1]:.4f}]")
+    if res.certificate:
+        c = res.certificate
+        lines.append(f"  workspace certificate: {c.status}, P >= {c.lower_bound:.4f} on every pose of the chosen "
+                     f"station(s) ({c.boxes} boxes, {c.seconds:.2f} s)")
     if rel:
         lines.append(f"  continuous relaxation: lower bound {rel.get('lower_bound', float('nan')):.1f}, "
                      f"continuous optimum {rel.get('continuous_cost', float('nan')):.1f}")
@@ -134,6 +146,43 @@ def run_allocate(args: argparse.Namespace) -> int:
         lines.append(f"    {name:16s} cost {c['cost']:8.1f}  P {c['probability']:.4f}  "
                      + ("" if theta is None else f"bound {c['joint_bound']:.4f}  ") + f"{ok}; "
                      f"optimum saves {c['cost'] - res.cost:+.1f}")
+    emit(args, data, "\n".join(lines), "allocate")
+    return 0
+
+
+def _run_yield(args: argparse.Namespace, machine, grid, theta) -> int:
+    """``allocate --yield-target P``: the machine-yield design beside the per-station optimum."""
+    if not 0 < args.yield_target < 1:
+        raise AllocatorError(f"--yield-target: found {args.yield_target}; allowed: a probability strictly between 0 and 1")
+    for flag, given in (("--pose", args.pose), ("--angle-limit", theta), ("--certify", args.certify or None)):
+        if given is not None:
+            raise AllocatorError(f"--yield-target with {flag}; allowed: --yield-target with --station, --reference "
+                                 "and the solver options")
+    res = design.allocate(
+        machine, yield_target=args.yield_target, radius=args.radius, stations=args.station,
+        reference=args.reference, solver=args.solver, time_limit=args.time_limit, mc_samples=args.samples,
+        seed=args.seed, grid=grid, progress=_Progress("allocate --yield-target"),
+    )
+    y = res.machine_yield
+    ps = y["per_station_optimum"]
+    data = res.to_dict()
+
+    def mc_text(mc: dict | None) -> str:
+        return "" if not mc else f"; Monte Carlo yield {mc['p']:.4f} [{mc['ci'][0]:.4f}, {mc['ci'][1]:.4f}]"
+
+    lines = [
+        f"least-cost grades for the machine-yield bound prod_i P(e_v,i <= {args.radius:g} mm) >= {args.yield_target:g} "
+        f"(stations {', '.join(y['stations'])}, each at its worst pose):",
+        "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
+        f"  cost {res.cost:.1f}   bound {y['bound']:.4f}{mc_text(y.get('monte_carlo'))}",
+        "  per station: " + ", ".join(f"{s} {v['probability']:.4f}" for s, v in y["per_station"].items()),
+        f"  optimal: {res.optimal} ({res.pose_rounds} round(s), {res.exact_time_s:.2f} s exact search, "
+        f"{res.solve_time_s:.2f} s in all)",
+        f"  per-station optimum (every station P >= {args.yield_target:g}): cost {ps['cost']:.1f}, bound "
+        f"{ps['bound']:.4f}{mc_text(ps.get('monte_carlo'))}",
+        "    " + ", ".join(f"{c}={g}" for c, g in ps["grades"].items()),
+        f"  extra cost of the machine-yield guarantee: {y['extra_cost']:+.1f}",
+    ]
     emit(args, data, "\n".join(lines), "allocate")
     return 0
 
