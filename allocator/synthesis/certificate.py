@@ -489,14 +489,19 @@ def certify(
 
     from allocator.synthesis.exact import _grid
 
-    # The starting design (box corners included) only seeds the smallest P seen: it
-    # tightens the stopping test early and never enters the bound.
+    # The starting design (box corners included) and a local descent from its best point
+    # only seed the smallest P seen: they tighten the stopping test early and never enter
+    # the bound.
     seeds, _ = _grid(machine)
     for k in range(len(models)):
         jac = models[k].jacobians(seeds)
         p_seed = np.asarray(ball_probability((jac * var[k]) @ np.swapaxes(jac, -1, -2), radius), float)
         i = int(np.argmin(p_seed))
         worst[k] = (float(p_seed[i]), seeds[i].copy())
+        for j in np.argsort(p_seed)[:3]:
+            q, p = _refine(models[k], var[k], seeds[j], bounds, radius)
+            if p < worst[k][0]:
+                worst[k] = (p, q)
         push(k, bounds[:, 0][None, :].copy(), bounds[:, 1][None, :].copy())
 
     def upper() -> float:
