@@ -21,7 +21,7 @@ from ..errors import AllocatorError
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
-from .sections import orientation_analysis, sensitivity_analysis, workspace_analysis
+from .sections import machine_yield_section, orientation_analysis, sensitivity_analysis, workspace_analysis
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
@@ -181,6 +181,8 @@ def reproduce(
     robust = design.allocate(machine, target=target, radius=radius, robust=True, mc_samples=mc_samples, seed=seed + 1)
     yield_mc = montecarlo.machine_yield(machine, robust.grades, pose=robust.critical.pose, radius=radius,
                                         samples=200_000, seed=seed)
+    yield_sec = machine_yield_section(machine, robust.grades, radius=radius,
+                                      samples=min(mc_samples, 200_000), seed=seed)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     targets = list(np.round(np.linspace(0.55, 0.85, 13), 4))
     front = pareto_front(problem, targets)
@@ -189,7 +191,8 @@ def reproduce(
     figs["pareto"] = str(pareto_figure(front, scheme_points, fig_dir / "pareto.png", radius=radius))
     results["allocation"] = {
         "paper_setting": best.to_dict(), "robust_all_stations": robust.to_dict(),
-        "robust_machine_yield": yield_mc, "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
+        "robust_machine_yield": yield_mc, "machine_yield": yield_sec.data, "machine_yield_text": yield_sec.text,
+        "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
     }
     log(f"  optimum {best.grades} cost {best.cost:.1f} P {best.probability:.4f} (optimal: {best.optimal})")
     log(f"  robust  {robust.grades} cost {robust.cost:.1f} P {robust.probability:.4f}")
@@ -287,6 +290,8 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         f"Robust design, every station: {', '.join(f'{k}={v}' for k, v in robust.grades.items())}, cost {robust.cost:.1f}, "
         f"worst-station P {robust.probability:.4f}; whole-machine yield (all six stations within r at once, "
         f"Monte Carlo) {yield_mc['p']:.4f} [{yield_mc['ci'][0]:.4f}, {yield_mc['ci'][1]:.4f}].",
+        "",
+        results["allocation"].get("machine_yield_text", ""),
         "",
         f"![Pareto]({f['pareto']})",
         "",

@@ -199,3 +199,46 @@ def sensitivity_analysis(
         "  top parameters: " + ", ".join(f"{p} {v:.1f}%" for p, v in contrib.ranking(top)),
     ]
     return Section(data, "\n".join(lines), figs)
+
+
+YIELD_SENTENCE = (
+    "A buyer of the machine should look at the machine yield: one machine carries one draw of "
+    "the errors, and it is accepted only if every station is within r at once. A buyer of its "
+    "parts should look at the per-station P: it is the share of the parts from that station "
+    "that are within r."
+)
+
+
+def machine_yield_section(
+    machine: Machine, grades: Any, *, radius: float, stations: list[str] | None = None, samples: int = 200_000,
+    seed: int = 0, grid: Any = None,
+) -> Section:
+    """Per-station P and the whole-machine yield side by side (bound Π P_i and Monte Carlo).
+
+    Each station sits at its own worst pose; the bound is the Gaussian-correlation product
+    (:func:`allocator.allocation.design.yield_bound`), the Monte Carlo draws one error vector
+    per machine for all stations (:func:`allocator.synthesis.montecarlo.machine_yield`).
+    """
+    from allocator.allocation.design import yield_bound
+    from allocator.synthesis import montecarlo
+
+    bound = yield_bound(machine, grades, radius=radius, stations=stations, grid=grid)
+    mc = montecarlo.machine_yield(machine, grades, poses={s: v["pose"] for s, v in bound["per_station"].items()},
+                                  radius=radius, samples=samples, seed=seed) if samples else None
+    rows = [f"| {s} | {_fmt_pose(v['pose'])} | {v['probability']:.4f} | "
+            f"{'' if mc is None else format(mc['per_station'][s], '.4f')} |" for s, v in bound["per_station"].items()]
+    mc_text = "" if mc is None else (f"; Monte Carlo on the nonlinear chains ({mc['samples']:,d} machines, seed "
+                                     f"{mc['seed']}): {mc['p']:.4f} [{mc['ci'][0]:.4f}, {mc['ci'][1]:.4f}]")
+    text = "\n".join([
+        f"Per-station P and machine yield, r = {radius:g} mm, each station at its worst pose:",
+        "",
+        "| station | worst pose | exact P | Monte Carlo P |",
+        "|---|---|---|---|",
+        *rows,
+        "",
+        f"Machine yield (every station within r at once): lower bound prod P_i = {bound['bound']:.4f} "
+        f"(Gaussian correlation inequality){mc_text}.",
+        "",
+        YIELD_SENTENCE,
+    ])
+    return Section({"radius": radius, **bound, "monte_carlo": mc, "sentence": YIELD_SENTENCE}, text)
