@@ -221,11 +221,48 @@ def block_performance_allocation() -> str:
     return bench_allocation_scale.readme_block(_load("bench_allocation_scale.json"))
 
 
+def block_certificate_yield() -> str:
+    """The workspace certificates and the machine-yield design (experiments/certificate_yield.py)."""
+    b = _load("certificate_yield.json")
+    st = b["settings"]
+    load = ", ".join(f"{x:.1f}" for x in b["load_average_start"])
+    lines = [
+        f"Certificates at r = {st['radius']:g} mm, gap {st['gap']:g}, at most {st['max_boxes']:,d} boxes (load average "
+        f"at the start {load}; times depend on it):",
+        "",
+        "| model | scheme | proven min P ≥ | smallest P found | gap | boxes | time |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, c in b["certificates"].items():
+        lines.append(f"| `{name}` | {c['scheme']} | {c['lower_bound']:.4f} | {c['worst_probability']:.4f} | "
+                     f"{c['gap']:.1e} | {c['boxes']:,d} | {c['seconds']:.1f} s |")
+    o = b["optimum_certificate"]
+    lines += [
+        "",
+        f"The least-cost design of `shoe_last` for P ≥ {st['target']:g} ({_g(o['grades'])}, cost {o['cost']:.1f}) "
+        f"is certified over the workspace of its constrained station: P ≥ {o['lower_bound']:.4f} "
+        f"({o['boxes']:,d} boxes, {o['seconds']:.1f} s).",
+        "",
+        f"Machine yield ≥ {st['yield_target']:g} on `shoe_last` (all six stations, each at its worst pose; Monte Carlo "
+        f"{b['yield_design']['monte_carlo']['samples']:,d} machines, seed {b['yield_design']['monte_carlo']['seed']}):",
+        "",
+        "| design | grades (cutter support, x guide rail, z guide rail, worm gear, reducer housing) | cost "
+        "| bound Π P_i | Monte Carlo yield |",
+        "|---|---|---|---|---|",
+    ]
+    y, ps = b["yield_design"], b["yield_design"]["per_station_optimum"]
+    for label, d in (("least cost, yield bound ≥ target", y), ("per-station optimum, every P_i ≥ target", ps)):
+        lines.append(f"| {label} | {_g(d['grades'])} | {d['cost']:.1f} | {d['bound']:.4f} | {_ci(d['monte_carlo'])} |")
+    lines += ["", f"The machine-yield guarantee costs {y['extra_cost']:+.1f} over the per-station optimum."]
+    return "\n".join(lines)
+
+
 BLOCKS: dict[str, Callable[[], str]] = {
     "table1": block_table1,
     "five-axis-example": block_five_axis,
     "performance-mc": block_performance_mc,
     "performance-allocation": block_performance_allocation,
+    "certificate-yield": block_certificate_yield,
 }
 
 
