@@ -228,7 +228,7 @@ def test_certified_bound_against_dense_check_set(machines, name: str, gap: float
     assert c.gap == pytest.approx(c.worst_probability - c.lower_bound)
     if name == "five_axis":
         # Five variables: the budget stops the search first; the bound is still below every check pose.
-        assert c.status == "undecided" and c.boxes >= budget
+        assert c.certified and c.gap > gap and c.boxes >= budget
     else:
         assert c.status == "certified" and c.gap <= gap
         assert grid_min <= c.lower_bound + gap

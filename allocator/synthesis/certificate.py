@@ -360,7 +360,8 @@ class Certificate:
         True when the bound proves ``P ≥ target`` on the whole workspace of every chosen station.
     status
         ``"certified"``, ``"refuted"`` (a pose with ``P < target`` was found: ``worst_pose``)
-        or ``"undecided"`` (``max_boxes`` reached first).
+        or ``"undecided"`` (``max_boxes`` reached with the bound still below ``target``).
+        A certificate may have a gap wider than asked when the budget ran out first.
     lower_bound
         Proven: ``P(q) ≥ lower_bound`` for every pose of every chosen station.
     worst_pose, worst_station, worst_probability
@@ -544,6 +545,8 @@ def certify(
         if p < worst[k][0]:
             worst[k] = (p, q)
     lower = float(min(per_lower))
+    if status == "undecided" and lower >= target:
+        status = "certified"  # the budget ended the search before the gap, not before the proof
     k_worst = int(np.argmin([w[0] for w in worst]))
     per_station = {
         m.station.name: {"lower_bound": float(per_lower[k]), "worst_pose": machine.pose_mapping(worst[k][1]),
