@@ -24,6 +24,15 @@ The bound on a box ``B`` with centre ``c`` and half-widths ``h``:
    probability of that matrix is a lower bound of ``P(q)`` on all of ``B``; every ``η``
    gives one, and the largest over a few ``η`` around the trace-minimising value is kept.
 
+4. **Second-order Taylor bound** (usually the tighter one): along the segment from ``c``
+   to ``q``, ``Σ(q) ⪯ Σ(c) + Σ_k h_k |∂_kΣ(c)| + ½ sup‖Σ''‖₂ I`` with ``|A|`` the matrix
+   absolute value and ``Σ''`` bounded entry-wise from interval bounds of ``J``, ``∂J/∂q``
+   and ``∂²J/∂q²``. Since P depends on Σ only up to rotations, the same bound is applied
+   to ``Q(q) Σ(q) Q(q)ᵀ`` with ``Q = exp(Σ_k (q_k − c_k) Ω_k)``, ``Ω_k`` skew and chosen to
+   cancel the part of ``∂_kΣ`` that only turns the error ellipsoid; its remainder grows by
+   ``4‖Ω‖²‖Σ‖ + 4‖Ω‖‖Σ'‖`` (see :func:`box_lower_bounds`). Every choice of ``Ω`` and ``η``
+   is valid; the largest of the few lower bounds tried is kept.
+
 As ``h → 0``, ``W → 0`` and the bound tends to ``P(c)``. The search keeps the boxes of
 every chosen station in one heap ordered by their bound, splits the worst box along the
 variable that contributes most to ``W``, and stops when the smallest bound is within
