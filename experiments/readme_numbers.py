@@ -235,7 +235,8 @@ def block_certificate_yield() -> str:
     ]
     for name, c in b["certificates"].items():
         lines.append(f"| `{name}` | {c['scheme']} | {c['lower_bound']:.4f} | {c['worst_probability']:.4f} | "
-                     f"{c['gap']:.1e} | {c['boxes']:,d} | {c['seconds']:.1f} s |")
+                     f"{c['gap']:.1e}{' (budget reached first)' if c['gap'] > c['gap_requested'] else ''} | "
+                     f"{c['boxes']:,d} | {c['seconds']:.1f} s |")
     o = b["optimum_certificate"]
     lines += [
         "",
