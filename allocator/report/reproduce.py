@@ -22,7 +22,8 @@ from ..errors import AllocatorError
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
-from .sections import grade_cost_table, orientation_analysis, sensitivity_analysis, workspace_analysis
+from .sections import (grade_cost_table, machine_yield_section, orientation_analysis, sensitivity_analysis,
+                       workspace_analysis)
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
@@ -277,6 +278,8 @@ def reproduce(
     robust = design.allocate(machine, target=target, radius=radius, robust=True, mc_samples=mc_samples, seed=seed + 1)
     yield_mc = montecarlo.machine_yield(machine, robust.grades, pose=robust.critical.pose, radius=radius,
                                         samples=200_000, seed=seed)
+    yield_sec = machine_yield_section(machine, robust.grades, radius=radius,
+                                      samples=min(mc_samples, 200_000), seed=seed)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     targets = list(np.round(np.linspace(0.55, 0.85, 13), 4))
     front = pareto_front(problem, targets)
@@ -286,7 +289,8 @@ def reproduce(
                                        optimum=(best.probability, best.cost)))
     results["allocation"] = {
         "paper_setting": best.to_dict(), "robust_all_stations": robust.to_dict(),
-        "robust_machine_yield": yield_mc, "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
+        "robust_machine_yield": yield_mc, "machine_yield": yield_sec.data, "machine_yield_text": yield_sec.text,
+        "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
     }
     log(f"  optimum {_grades(best.grades)}: cost {best.cost:.1f}, P {best.probability:.4f}"
         f" ({'proven optimal' if best.optimal else 'not proven optimal'})")
@@ -449,6 +453,8 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
            f"than {best.critical.station} needs tighter grades."),
         "",
         _yield_text(yield_mc, results["target"]),
+        "",
+        results["allocation"].get("machine_yield_text", ""),
         "",
         f"![Pareto]({f['pareto']})",
         "",
