@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import allocator
+from allocator.errors import AllocatorError
 from allocator.allocation import design
 from allocator.analysis import designs
 from allocator.cli import main
@@ -299,3 +300,14 @@ def test_cli_certify_matches_library_and_rejects_bad_input(capsys, vmc) -> None:
         assert main(["certify", "vmc_3axis", *bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("allocator: error:")
+
+
+def test_certify_refuses_correlated_parameters_in_one_line(tmp_path) -> None:
+    from allocator.model import builtin_models
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    path = tmp_path / "vmc_corr.toml"
+    path.write_text(text + '\n[[correlations]]\ncomponents = ["x axis", "y axis"]\ncoefficient = 0.5\n',
+                    encoding="utf-8")
+    with pytest.raises(AllocatorError, match="correlated parameters"):
+        allocator.certify(allocator.load_model(path), "standard", radius=0.05, target=0.5)

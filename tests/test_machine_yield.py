@@ -180,3 +180,24 @@ def test_report_section_and_cli(small: allocator.Machine, tmp_path, capsys) -> N
         assert len(err) == 1 and err[0].startswith("allocator: error:")
     with pytest.raises(AllocatorError, match="exactly one"):
         montecarlo.machine_yield(small, "fine", samples=10)
+
+
+def test_machine_yield_draws_the_model_s_correlations(tmp_path) -> None:
+    # One station: the per-station fraction of the shared draw must follow the correlated
+    # exact P (first order ≈ nonlinear here), and not the independent one.
+    from allocator import synthesis
+    from allocator.model import builtin_models
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    path = tmp_path / "vmc_corr.toml"
+    path.write_text(text + '\n[[correlations]]\ncomponents = ["x axis", "y axis", "z axis"]\ncoefficient = 0.9\n',
+                    encoding="utf-8")
+    corr, plain = allocator.load_model(path), allocator.load_model("vmc_3axis")
+    pose = {"x": 300.0, "y": 250.0, "z": -300.0}
+    radius = 0.018
+    p_corr = synthesis.probability(corr, "standard", station=1, pose=pose, radius=radius)
+    p_plain = synthesis.probability(plain, "standard", station=1, pose=pose, radius=radius)
+    got = montecarlo.machine_yield(corr, "standard", pose=pose, radius=radius, samples=200_000, seed=3)
+    lo, hi = got["ci999"]
+    assert abs(p_corr - p_plain) > 3 * (hi - lo), (p_corr, p_plain)
+    assert lo - 2e-3 <= p_corr <= hi + 2e-3 and not lo - 2e-3 <= p_plain <= hi + 2e-3

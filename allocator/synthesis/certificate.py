@@ -54,14 +54,17 @@ from typing import Mapping, Sequence
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import minimize
 
+from allocator import _lazy_function
 from allocator.errors import AllocatorError
 from allocator.kinematics.errormodel import ErrorModel, error_model
+from allocator.model.correlations import machine_correlation
 from allocator.model.machine import Machine, Station
 from allocator.model.tolerances import resolve_grades, variances
 from allocator.prob import ball_probability
 from allocator.synthesis.exact import DEFAULT_RADIUS, Grades, _check_radius
+
+minimize = _lazy_function("scipy.optimize", "minimize")
 
 __all__ = ["Certificate", "certify", "IntervalFunction", "box_lower_bounds"]
 
@@ -480,6 +483,11 @@ def certify(
         raise AllocatorError("certify: stations = []; allowed: at least one station")
     bounds = machine.bounds_internal()
     models = [error_model(machine, st) for st in chosen]
+    used = sorted({p for m in models for p in m.parameters})
+    if machine_correlation(machine, used) is not None:
+        # The box bounds take Σ = J diag(σ²) Jᵀ; a correlated Σ needs another Loewner bound.
+        raise AllocatorError(f"certify: {machine.name!r} has correlated parameters ([[correlations]]); allowed: "
+                             "independent parameters (check the worst pose with allocator simulate instead)")
     var = [np.array([var_all[p] for p in m.parameters]) for m in models]
     heap: list = []
     counter = 0

@@ -326,7 +326,7 @@ def machine_yield(
     radius: float = 0.05,
     samples: int = 200_000,
     seed: int = 0,
-    distribution: str = "normal",
+    distribution: str = "model",
     chunk: int = 1 << 15,
 ) -> dict:
     """P(every chosen station within r at once), by Monte Carlo on the nonlinear chains.
@@ -358,9 +358,11 @@ def machine_yield(
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
     assignment = resolve_grades(machine, grades)
-    sc = scales(machine, assignment, distribution)
+    sc = scales(machine, assignment, "normal" if distribution == "model" else distribution)
     params = [p for p in machine.parameters if p in sc]
     scale = np.array([sc[p] for p in params])
+    # Correlations and per-component shapes act on the same shared draw.
+    tr = transform_for(machine, assignment, params, distribution)
     col = {p: i for i, p in enumerate(params)}
     if stations is not None:
         names = [machine.station(s).name for s in stations]
@@ -383,7 +385,9 @@ def machine_yield(
     done = 0
     while done < samples:
         m = min(chunk, samples - done)
-        if distribution == "normal":
+        if tr is not None:
+            d = tr(gen.standard_normal((m, len(params))))
+        elif distribution != "uniform":
             d = gen.standard_normal((m, len(params))) * scale
         else:
             d = gen.uniform(-1.0, 1.0, (m, len(params))) * scale
