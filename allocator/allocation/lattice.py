@@ -1,0 +1,329 @@
+"""Exact least-cost allocation by branch and bound on the grade lattice.
+
+The feasible assignments form a down-set of the grade lattice: P is non-increasing in
+every variance (Anderson) and variances are non-decreasing in grade, so tightening any
+component of a passing assignment keeps it passing. A node of the search is a box of
+grade ranges ``lo_j ≤ g_j ≤ hi_j`` (grade indices, 0 = tightest); three facts decide it
+with the exact probability, no relaxation needed:
+
+- if the tightest corner ``lo`` fails, no point of the box passes (box empty);
+- if ``lo`` with component ``j`` moved to grade ``g`` fails, no point with ``g_j ≥ g``
+  passes, so ``hi_j`` falls below ``g`` (propagation, one batched probability call);
+- if the cheapest point of the box passes, it is the box's optimum (box solved).
+
+Otherwise the cheapest point fails; it is tightened to a minimal failing point ``y``
+inside the box, and every passing point of the box has some ``g_j < y_j``: the box is
+split into the disjoint children ``g_1 ≥ y_1, …, g_{j-1} ≥ y_{j-1}, g_j < y_j``.
+
+Bounds are separable. With multipliers ``μ ≥ 0`` on linear necessary cuts
+``Σ_j a_kj(g_j) ≤ 1`` (the hull cuts of :mod:`allocator.allocation.hull`), every passing
+point of a box costs at least ``Σ_j min_{g ∈ [lo_j, hi_j]} (c_j(g) + Σ_k μ_k a_kj(g)) − Σ_k μ_k``
+(Lagrangian relaxation; ``μ = 0`` is the plain range bound). The multipliers are the
+duals of the hull-cut LP solved once at the root. With the incumbent's cost ``U``, a grade
+whose reduced cost alone lifts the bound to ``U`` is dropped from its range (reduced-cost
+fixing), which raises ``lo`` and lets propagation lower the other ranges.
+
+Nodes are explored best bound first, so the certified lower bound is the smallest bound
+of the open nodes; the incumbent starts from the greedy repair of the cheapest point.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from allocator.allocation.problem import AllocationProblem
+from allocator.allocation.result import AllocationResult
+
+__all__ = ["lattice_search"]
+
+# Relative tolerance under which a bound counts as reaching the incumbent.
+_CLOSE = 1e-12
+# Progress is reported at most this often (s).
+_REPORT_EVERY = 0.5
+
+Progress = Callable[[dict], None]
+
+
+class _Tables:
+    """Per-component cost tables as one padded array ``(T, J, G)``: plain costs and Lagrangian ones."""
+
+    def __init__(self, problem: AllocationProblem, extra: list[tuple[np.ndarray, float]]) -> None:
+        J = problem.n_components
+        G = max(problem.n_grades)
+        base = np.full((J, G), np.inf)
+        for j, c in enumerate(problem.costs):
+            base[j, :len(c)] = c
+        tables, offsets = [base], [0.0]
+        for flat_rc, const in extra:
+            t = np.full((J, G), np.inf)
+            for j in range(J):
+                a, b = problem.offsets[j], problem.offsets[j + 1]
+                t[j, :b - a] = flat_rc[a:b]
+            tables.append(t)
+            offsets.append(const)
+        self.t = np.stack(tables)  # (T, J, G)
+        self.const = np.array(offsets)
+        self.grade = np.arange(G)
+
+    def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per table the box bound ``(T,)`` and the per-component minima ``(T, J)``."""
+        inside = (self.grade[None, :] >= lo[:, None]) & (self.grade[None, :] <= hi[:, None])  # (J, G)
+        masked = np.where(inside[None], self.t, np.inf)
+        mins = masked.min(axis=2)
+        return mins.sum(axis=1) + self.const, mins
+
+
+def _root_multipliers(problem: AllocationProblem, incumbent: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """Lagrangian cost tables from the dual of the hull-cut LP (empty without highspy)."""
+    from allocator.allocation import search as _search
+
+    if not _search.available():
+        return []
+    import highspy
+
+    hull = _search._HullRows(problem)
+    rows: list[np.ndarray] = []
+    covs = problem.covariances(incumbent)
+    eye = np.eye(3)
+    for i in range(problem.n_constraints):
+        _, vecs = np.linalg.eigh(covs[i])
+        vecs = vecs[:, ::-1]
+        candidates = [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]
+        for w, basis in candidates:
+            row = hull.row(i, w, basis)
+            if row is not None:
+                rows.append(row)
+    if not rows:
+        return []
+    h = _search._new_highs()
+    n = int(problem.offsets[-1])
+    inf = highspy.kHighsInf
+    h.addVars(n, np.zeros(n), np.ones(n))
+    costs = problem.flat_costs.astype(float)
+    h.changeColsCost(n, np.arange(n, dtype=np.int32), costs)
+    J = problem.n_components
+    h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32),
+              np.arange(n, dtype=np.int32), np.ones(n))
+    A = np.array(rows)
+    for row in A:
+        nz = np.flatnonzero(row)
+        h.addRow(-inf, 1.0, len(nz), nz.astype(np.int32), row[nz].astype(float))
+    h.run()
+    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        return []
+    dual = np.asarray(h.getSolution().row_dual)[J:]
+    mu = np.maximum(-dual, 0.0)  # HiGHS: ≤-rows of a minimisation have non-positive duals
+    if not np.any(mu > 0):
+        return []
+    return [(costs + mu @ A, -float(mu.sum()))]
+
+
+def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarray,
+                     order: np.ndarray) -> np.ndarray:
+    """Tighten a failing ``point`` inside the box, component by component in ``order``.
+
+    Each component moves to the tightest grade ``≥ lo_j`` at which the point still fails
+    (one batched call per component).
+    """
+    t = problem.target
+    g = point.copy()
+    for j in order:
+        cur = int(g[j])
+        if cur <= lo[j]:
+            continue
+        cand = np.repeat(g[None, :], cur - lo[j], axis=0)
+        cand[:, j] = np.arange(lo[j], cur)
+        fails = np.atleast_1d(problem.min_probability(cand)) < t
+        k = cur
+        while k > lo[j] and fails[k - 1 - lo[j]]:
+            k -= 1
+        g[j] = k
+    return g
+
+
+def _greedy(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
+    from allocator.allocation.search import _repair
+
+    return _repair(problem, point)
+
+
+def lattice_search(
+    problem: AllocationProblem,
+    *,
+    time_limit: float = 60.0,
+    progress: Progress | None = None,
+) -> AllocationResult:
+    """Least-cost assignment with ``min`` group value ``≥ target`` by branch and bound on the lattice.
+
+    The caller has checked that the tightest grades meet the target.
+
+    Parameters
+    ----------
+    problem
+        The allocation problem.
+    time_limit
+        Wall-clock limit (s).
+    progress
+        Called about twice a second with the search state (``elapsed_s``,
+        ``lower_bound``, ``upper_bound``, ``nodes``, ``open``).
+
+    Returns
+    -------
+    AllocationResult
+        ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
+        the certified ``lower_bound`` (smallest bound of the open boxes) and the ``gap``.
+    """
+    start = time.perf_counter()
+    target = problem.target
+    n_grades = np.array(problem.n_grades, dtype=np.int64)
+    J = problem.n_components
+    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+
+    best = _greedy(problem, cheapest)
+    best_cost = float(problem.cost(best))
+    tables = _Tables(problem, _root_multipliers(problem, best))
+    counts = {"lagrangian": len(tables.const) - 1}
+    nodes = 0
+    evaluations = 0
+
+    def passes(points: np.ndarray) -> np.ndarray:
+        nonlocal evaluations
+        evaluations += len(points)
+        return np.atleast_1d(problem.min_probability(points)) >= target
+
+    def tighten(lo: np.ndarray, hi: np.ndarray) -> tuple[float, np.ndarray] | None:
+        """Propagate a box to its fixpoint; ``(bound, mins)`` or None when it holds nothing better."""
+        lo_moved = True
+        while True:
+            if lo_moved:
+                if not passes(lo[None, :])[0]:
+                    return None
+                # Largest passing grade per component with the others at lo.
+                span = hi - lo
+                movable = np.flatnonzero(span > 0)
+                if len(movable):
+                    reps = span[movable]
+                    comp = np.repeat(movable, reps)
+                    grade = np.concatenate([np.arange(lo[j] + 1, hi[j] + 1) for j in movable])
+                    cand = np.repeat(lo[None, :], len(comp), axis=0)
+                    cand[np.arange(len(comp)), comp] = grade
+                    ok = passes(cand)
+                    start_at = 0
+                    for j, r in zip(movable, reps):
+                        seg = ok[start_at:start_at + r]
+                        start_at += r
+                        # Monotone: the passing grades are a prefix (first failure ends it).
+                        fail = np.flatnonzero(~seg)
+                        if len(fail):
+                            hi[j] = lo[j] + int(fail[0])
+                lo_moved = False
+            bound, mins = tables.bounds(lo, hi)
+            top = float(bound.max())
+            if top >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
+                return None
+            # Reduced-cost fixing at both ends of every range, for every table.
+            room = best_cost - (bound[:, None] - mins)  # (T, J): what component j may cost
+            allowed = np.all(tables.t < room[:, :, None] - 1e-12 * max(1.0, abs(best_cost)), axis=0)  # (J, G)
+            changed = False
+            for j in range(J):
+                a, b = int(lo[j]), int(hi[j])
+                while a <= b and not allowed[j, a]:
+                    a += 1
+                while b >= a and not allowed[j, b]:
+                    b -= 1
+                if a > b:
+                    return None
+                if a != lo[j]:
+                    lo[j] = a
+                    lo_moved = True
+                if b != hi[j]:
+                    hi[j] = b
+                    changed = True
+            if not (lo_moved or changed):
+                return top, mins
+
+    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = []
+    tie = itertools.count()
+    last_report = start
+    status = "optimal"
+
+    def push(lo: np.ndarray, hi: np.ndarray) -> None:
+        out = tighten(lo, hi)
+        if out is not None:
+            heapq.heappush(heap, (out[0], next(tie), lo, hi))
+
+    push(problem.tightest(), n_grades - 1)
+    while heap:
+        if time.perf_counter() - start >= time_limit:
+            status = "time_limit"
+            break
+        bound, _, lo, hi = heapq.heappop(heap)
+        if bound >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
+            heap.clear()
+            break
+        nodes += 1
+        # Cheapest point of the box (ties at the tightest grade, the likelier to pass).
+        inside = (tables.grade[None, :] >= lo[:, None]) & (tables.grade[None, :] <= hi[:, None])
+        plain = np.where(inside, tables.t[0], np.inf)
+        x = np.argmin(plain, axis=1).astype(np.int64)
+        if passes(x[None, :])[0]:
+            cost = float(problem.cost(x))
+            if cost < best_cost:
+                best, best_cost = x, cost
+            continue  # the box's least cost is reached at x
+        # A Lagrangian-cheapest point, repaired, may improve the incumbent.
+        if len(tables.t) > 1 and nodes % 16 == 1:
+            lag = np.argmin(np.where(inside, tables.t[-1], np.inf), axis=1).astype(np.int64)
+            fixed = _greedy(problem, lag)
+            cost = float(problem.cost(fixed))
+            if cost < best_cost:
+                best, best_cost = fixed, cost
+        # Tighten first where tightening is cheap, so that the failing point keeps its
+        # expensive components loose and the children's bounds rise.
+        step = np.array([problem.costs[j][lo[j]] - problem.costs[j][x[j]] for j in range(J)])
+        y = _minimal_failing(problem, x, lo, np.argsort(step, kind="stable"))
+        prefix_lo = lo.copy()
+        for j in np.flatnonzero(y > lo):
+            c_lo, c_hi = prefix_lo.copy(), hi.copy()
+            c_hi[j] = y[j] - 1
+            if np.all(c_lo <= c_hi):
+                push(c_lo, c_hi)
+            prefix_lo[j] = y[j]
+            if prefix_lo[j] > hi[j]:
+                break
+        now = time.perf_counter()
+        if progress is not None and now - last_report >= _REPORT_EVERY:
+            last_report = now
+            progress({"elapsed_s": now - start, "lower_bound": heap[0][0] if heap else best_cost,
+                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap)})
+
+    lower = best_cost if (status == "optimal" or not heap) else min(best_cost, heap[0][0])
+    if status == "time_limit" and not heap:
+        status = "optimal"
+    optimal = status == "optimal"
+    elapsed = time.perf_counter() - start
+    probs = problem.probabilities(best)
+    gap = 0.0 if optimal else (best_cost - lower) / max(abs(best_cost), 1e-12)
+    return AllocationResult(
+        grades=problem.grades_of(best),
+        cost=best_cost,
+        probability=float(problem.combine(probs).min()),
+        probabilities=dict(zip(problem.constraint_names, map(float, probs))),
+        optimal=optimal,
+        iterations=nodes,
+        cuts=counts,
+        solve_time_s=elapsed,
+        solver="lattice-bb",
+        status=status,
+        target=target,
+        radius=problem.radius,
+        lower_bound=float(lower),
+        gap=float(gap),
+        nodes=int(nodes),
+    )
