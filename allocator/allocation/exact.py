@@ -319,6 +319,31 @@ def _solve(
                 counts["eigen"] += 1
 
 
+_METHODS = ("auto", "highspy", "solutions", "lattice", "cvxpy")
+
+
+def _prefer_lattice(problem: AllocationProblem, pool: object | None) -> bool:
+    """Whether ``method="auto"`` takes the lattice branch and bound.
+
+    Measured in experiments/bench_allocation_scale.py: the lattice search wins on the
+    random instances at every size and on the paper case, where every component acts on
+    every constraint; the persistent master wins on the robust 20-component shoe-last
+    problem, where each component acts on a quarter of the constraints (one station's)
+    and the per-constraint hull rows of its MILP bound it far better than the lattice
+    search's separable bounds. Runs that hand in a cut pool (Pareto fronts, pose rounds)
+    keep the master, whose cuts the lattice search does not use.
+    """
+    if pool is not None:
+        return False
+    acts = np.array([[float(np.abs(b[i]).max()) > 0.0 for i in range(problem.n_constraints)]
+                     for b in problem.blocks])
+    return float(acts.mean()) >= _LATTICE_DENSITY
+
+
+# Share of (component, constraint) pairs with a non-zero covariance block from which
+# ``method="auto"`` runs the lattice search.
+_LATTICE_DENSITY = 0.5
+
 # Probability evaluations (assignments × constraints) below which ``method="auto"``
 # enumerates: ~2 µs each in batches, i.e. ~20 ms, about one master solve.
 _ENUMERATE_BELOW = 10_000
@@ -357,7 +382,10 @@ def solve(
         same master with every integer-feasible point HiGHS stores on its way to each
         optimum checked by the oracle and cut when it fails too (lazy constraints emulated
         through the MIP solution callback: HiGHS 1.16 never calls its lazy-constraint
-        callback); ``"cvxpy"`` the
+        callback); ``"lattice"`` the branch and bound on the grade lattice
+        (:mod:`allocator.allocation.lattice`: boxes decided by the exact probability at
+        their corners, Lagrangian and LP bounds; ``auto``'s choice when no cut pool is
+        given and most components act on most constraints); ``"cvxpy"`` the
         solver-independent reference route (master rebuilt through cvxpy each iteration).
     pool
         A :class:`~allocator.allocation.search.SearchPool` of cuts from earlier solves
@@ -383,9 +411,9 @@ def solve(
     """
     from allocator.allocation import search
 
-    if method not in ("auto", "highspy", "solutions", "cvxpy"):
-        raise SolverError(f"method = {method!r}; allowed: 'auto', 'highspy', 'solutions', 'cvxpy'")
-    use_highspy = method in ("highspy", "solutions") or (
+    if method not in _METHODS:
+        raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in _METHODS)}")
+    use_highspy = method in ("highspy", "solutions", "lattice") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:
         return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
@@ -402,6 +430,10 @@ def solve(
         found = brute_force(problem)
         if found is not None:
             return found
+    if method == "lattice" or (method == "auto" and _prefer_lattice(problem, pool)):
+        from allocator.allocation.lattice import lattice_search
+
+        return lattice_search(problem, time_limit=time_limit, progress=progress)
     return search.search(problem, time_limit=time_limit,
                          pool=pool if isinstance(pool, search.SearchPool) else None, progress=progress,
                          every_solution=method == "solutions")

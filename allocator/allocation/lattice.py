@@ -46,6 +46,13 @@ __all__ = ["lattice_search"]
 _CLOSE = 1e-12
 # Progress is reported at most this often (s).
 _REPORT_EVERY = 0.5
+# Every this many boxes the Lagrangian-cheapest point is repaired into a candidate incumbent
+# (a repair costs about as much as 20 boxes).
+_REPAIR_EVERY = 32
+# Relative margin taken off HiGHS's LP objective (its feasibility tolerances are 1e-7).
+_LP_TOLERANCE = 1e-7
+# Right-hand-side slack of the hull rows, as in the persistent master.
+_SLACK = 1e-9
 
 Progress = Callable[[dict], None]
 
@@ -79,71 +86,118 @@ class _Tables:
         return mins.sum(axis=1) + self.const, mins
 
 
-def _root_multipliers(problem: AllocationProblem, incumbent: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """Lagrangian cost tables from the dual of the hull-cut LP (empty without highspy)."""
-    from allocator.allocation import search as _search
+class _BoxLP:
+    """The hull-cut LP relaxation, kept in one HiGHS model and re-solved over boxes.
 
-    if not _search.available():
-        return []
-    import highspy
+    Rows: one-hot per component and ``tr(W Σ_i) ≤ h(w)`` for the trace and, in the
+    eigenbasis of the first incumbent, every tabulated weight, at every constraint.
+    A box fixes the columns outside its ranges to 0; the LP optimum is then a lower
+    bound on every passing point of the box (HiGHS's objective, less its tolerance).
+    """
 
-    hull = _search._HullRows(problem)
-    rows: list[np.ndarray] = []
-    covs = problem.covariances(incumbent)
-    eye = np.eye(3)
-    for i in range(problem.n_constraints):
-        _, vecs = np.linalg.eigh(covs[i])
-        vecs = vecs[:, ::-1]
-        candidates = [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]
-        for w, basis in candidates:
-            row = hull.row(i, w, basis)
-            if row is not None:
-                rows.append(row)
-    if not rows:
-        return []
-    h = _search._new_highs()
-    n = int(problem.offsets[-1])
-    inf = highspy.kHighsInf
-    h.addVars(n, np.zeros(n), np.ones(n))
-    costs = problem.flat_costs.astype(float)
-    h.changeColsCost(n, np.arange(n, dtype=np.int32), costs)
-    J = problem.n_components
-    h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32),
-              np.arange(n, dtype=np.int32), np.ones(n))
-    A = np.array(rows)
-    for row in A:
-        nz = np.flatnonzero(row)
-        h.addRow(-inf, 1.0, len(nz), nz.astype(np.int32), row[nz].astype(float))
-    h.run()
-    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return []
-    dual = np.asarray(h.getSolution().row_dual)[J:]
-    mu = np.maximum(-dual, 0.0)  # HiGHS: ≤-rows of a minimisation have non-positive duals
-    if not np.any(mu > 0):
-        return []
-    return [(costs + mu @ A, -float(mu.sum()))]
+    def __init__(self, problem: AllocationProblem, incumbent: np.ndarray) -> None:
+        from allocator.allocation import search as _search
+
+        self.ok = False
+        if not _search.available():
+            return
+        import highspy
+
+        self.hs = highspy
+        hull = _search._HullRows(problem)
+        rows: list[np.ndarray] = []
+        covs = problem.covariances(incumbent)
+        eye = np.eye(3)
+        for i in range(problem.n_constraints):
+            _, vecs = np.linalg.eigh(covs[i])
+            vecs = vecs[:, ::-1]
+            for w, basis in [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]:
+                row = hull.row(i, w, basis)
+                if row is not None:
+                    rows.append(row)
+        if not rows:
+            return
+        self.problem = problem
+        self.n = n = int(problem.offsets[-1])
+        self.cols = np.arange(n, dtype=np.int32)
+        self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
+        self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
+        h = self.h = _search._new_highs()
+        inf = highspy.kHighsInf
+        h.addVars(n, np.zeros(n), np.ones(n))
+        self.costs = problem.flat_costs.astype(float)
+        h.changeColsCost(n, self.cols, self.costs)
+        J = self.J = problem.n_components
+        h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
+        self.A = np.array(rows)
+        for row in self.A:
+            nz = np.flatnonzero(row)
+            h.addRow(-inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), row[nz].astype(float))
+        self.solves = 0
+        self.ok = True
+
+    def bound(self, lo: np.ndarray, hi: np.ndarray) -> float | None:
+        """LP lower bound over the box; ``None`` when no point of the box meets the cuts."""
+        g, c = self.flat_grade, self.flat_comp
+        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
+        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        self.h.run()
+        self.solves += 1
+        status = self.h.getModelStatus()
+        ms = self.hs.HighsModelStatus
+        if status == ms.kInfeasible:
+            return None
+        if status != ms.kOptimal:
+            return -math.inf
+        value = float(self.h.getInfo().objective_function_value)
+        return value - _LP_TOLERANCE * max(1.0, abs(value))
+
+    def tables(self) -> list[tuple[np.ndarray, float]]:
+        """Lagrangian cost tables from the duals of the root LP (solved by the first ``bound``)."""
+        dual = np.asarray(self.h.getSolution().row_dual)[self.J:]
+        mu = np.maximum(-dual, 0.0)  # HiGHS: ≤-rows of a minimisation have non-positive duals
+        if not np.any(mu > 0):
+            return []
+        return [(self.costs + mu @ self.A, -float(mu.sum()))]
 
 
 def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarray,
                      order: np.ndarray) -> np.ndarray:
     """Tighten a failing ``point`` inside the box, component by component in ``order``.
 
-    Each component moves to the tightest grade ``≥ lo_j`` at which the point still fails
-    (one batched call per component).
+    Each component in turn moves to the tightest grade ``≥ lo_j`` at which the point
+    still fails (the greedy minimal failing point). Most components go all the way to
+    ``lo``; the points with the first ``k`` components of the order at ``lo`` are
+    evaluated in one batch, and by monotonicity the failing ones are a prefix, so one
+    round settles every component up to the first that must stay above ``lo`` and a
+    second batch finds that one's grade: two calls per component left above ``lo``.
     """
     t = problem.target
     g = point.copy()
-    for j in order:
-        cur = int(g[j])
-        if cur <= lo[j]:
-            continue
-        cand = np.repeat(g[None, :], cur - lo[j], axis=0)
-        cand[:, j] = np.arange(lo[j], cur)
+    rest = [int(j) for j in order if g[j] > lo[j]]
+    while rest:
+        cand = np.repeat(g[None, :], len(rest), axis=0)
+        for k, j in enumerate(rest):
+            cand[k:, j] = lo[j]
         fails = np.atleast_1d(problem.min_probability(cand)) < t
-        k = cur
-        while k > lo[j] and fails[k - 1 - lo[j]]:
-            k -= 1
-        g[j] = k
+        passing = np.flatnonzero(~fails)
+        settled = len(rest) if not len(passing) else int(passing[0])
+        for j in rest[:settled]:
+            g[j] = lo[j]
+        if settled == len(rest):
+            break
+        j = rest[settled]
+        cur = int(g[j])
+        # Grades lo_j + 1 … cur - 1 (lo_j itself passes): the tightest that still fails.
+        if cur - lo[j] > 1:
+            cand = np.repeat(g[None, :], cur - lo[j] - 1, axis=0)
+            cand[:, j] = np.arange(lo[j] + 1, cur)
+            fails = np.atleast_1d(problem.min_probability(cand)) < t
+            k = cur
+            while k > lo[j] + 1 and fails[k - 2 - lo[j]]:
+                k -= 1
+            g[j] = k
+        rest = rest[settled + 1:]
     return g
 
 
@@ -171,7 +225,8 @@ def lattice_search(
         Wall-clock limit (s).
     progress
         Called about twice a second with the search state (``elapsed_s``,
-        ``lower_bound``, ``upper_bound``, ``nodes``, ``open``).
+        ``lower_bound``, ``upper_bound``, ``nodes``, ``open``; ``master_solves`` 0 and
+        ``cuts`` for the same display as the master-based search).
 
     Returns
     -------
@@ -187,8 +242,12 @@ def lattice_search(
 
     best = _greedy(problem, cheapest)
     best_cost = float(problem.cost(best))
-    tables = _Tables(problem, _root_multipliers(problem, best))
-    counts = {"lagrangian": len(tables.const) - 1}
+    lp = _BoxLP(problem, best)
+    root_lp = lp.bound(problem.tightest(), n_grades - 1) if lp.ok else -math.inf
+    if root_lp is None:
+        root_lp = -math.inf  # cannot happen (the incumbent meets the cuts); bound nothing
+    tables = _Tables(problem, lp.tables() if lp.ok and math.isfinite(root_lp) else [])
+    counts = {"hull": len(lp.A) if lp.ok else 0}
     nodes = 0
     evaluations = 0
 
@@ -248,25 +307,40 @@ def lattice_search(
             if not (lo_moved or changed):
                 return top, mins
 
-    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = []
+    # Open boxes (bound, tie, lo, hi, stage). A child enters with the cheap bound of its
+    # ranges (stage 0); when it comes to the top it is propagated (stage 1), then bounded by
+    # the box LP (stage 2), and re-queued whenever its bound rose: boxes left in the heap
+    # when the bound reaches the incumbent are never worked on.
+    heap: list[tuple[float, int, np.ndarray, np.ndarray, int]] = []
     tie = itertools.count()
     last_report = start
     status = "optimal"
 
-    def push(lo: np.ndarray, hi: np.ndarray) -> None:
-        out = tighten(lo, hi)
-        if out is not None:
-            heapq.heappush(heap, (out[0], next(tie), lo, hi))
+    def close(bound: float) -> bool:
+        return bound >= best_cost - _CLOSE * max(1.0, abs(best_cost))
 
-    push(problem.tightest(), n_grades - 1)
+    lo0, hi0 = problem.tightest(), n_grades - 1
+    root = tighten(lo0, hi0)
+    if root is not None:
+        heapq.heappush(heap, (max(root[0], root_lp), next(tie), lo0, hi0, 2 if lp.ok else 1))
     while heap:
         if time.perf_counter() - start >= time_limit:
             status = "time_limit"
             break
-        bound, _, lo, hi = heapq.heappop(heap)
-        if bound >= best_cost - _CLOSE * max(1.0, abs(best_cost)):
+        bound, _, lo, hi, stage = heapq.heappop(heap)
+        if close(bound):
             heap.clear()
             break
+        if stage == 0:
+            out = tighten(lo, hi)
+            if out is not None:
+                heapq.heappush(heap, (max(bound, out[0]), next(tie), lo, hi, 2 if not lp.ok else 1))
+            continue
+        if stage == 1:
+            value = lp.bound(lo, hi)
+            if value is not None and not close(value):
+                heapq.heappush(heap, (max(bound, value), next(tie), lo, hi, 2))
+            continue
         nodes += 1
         # Cheapest point of the box (ties at the tightest grade, the likelier to pass).
         inside = (tables.grade[None, :] >= lo[:, None]) & (tables.grade[None, :] <= hi[:, None])
@@ -278,7 +352,7 @@ def lattice_search(
                 best, best_cost = x, cost
             continue  # the box's least cost is reached at x
         # A Lagrangian-cheapest point, repaired, may improve the incumbent.
-        if len(tables.t) > 1 and nodes % 16 == 1:
+        if len(tables.t) > 1 and nodes % _REPAIR_EVERY == 1:
             lag = np.argmin(np.where(inside, tables.t[-1], np.inf), axis=1).astype(np.int64)
             fixed = _greedy(problem, lag)
             cost = float(problem.cost(fixed))
@@ -292,16 +366,16 @@ def lattice_search(
         for j in np.flatnonzero(y > lo):
             c_lo, c_hi = prefix_lo.copy(), hi.copy()
             c_hi[j] = y[j] - 1
-            if np.all(c_lo <= c_hi):
-                push(c_lo, c_hi)
+            c_bound = float(tables.bounds(c_lo, c_hi)[0].max())
+            if not close(c_bound):
+                heapq.heappush(heap, (c_bound, next(tie), c_lo, c_hi, 0))
             prefix_lo[j] = y[j]
-            if prefix_lo[j] > hi[j]:
-                break
         now = time.perf_counter()
         if progress is not None and now - last_report >= _REPORT_EVERY:
             last_report = now
             progress({"elapsed_s": now - start, "lower_bound": heap[0][0] if heap else best_cost,
-                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap)})
+                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "master_solves": 0,
+                      "cuts": dict(counts)})
 
     lower = best_cost if (status == "optimal" or not heap) else min(best_cost, heap[0][0])
     if status == "time_limit" and not heap:
@@ -316,7 +390,7 @@ def lattice_search(
         probability=float(problem.combine(probs).min()),
         probabilities=dict(zip(problem.constraint_names, map(float, probs))),
         optimal=optimal,
-        iterations=nodes,
+        iterations=0,  # no MILP master: the work is in ``nodes``
         cuts=counts,
         solve_time_s=elapsed,
         solver="lattice-bb",

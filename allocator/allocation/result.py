@@ -26,7 +26,8 @@ class AllocationResult:
     optimal
         Whether the assignment is proven least-cost among all that meet the target.
     iterations
-        Master (MILP) solves for the exact method; assignments evaluated for brute force.
+        Master (MILP) solves for the exact method (0 for the lattice search, which has no
+        master); assignments evaluated for brute force.
     cuts
         Number of cuts added, by kind (``"initial"``, ``"eigen"``, ``"no_good"``).
     solve_time_s
@@ -44,7 +45,8 @@ class AllocationResult:
     gap
         ``(cost − lower_bound) / |cost|``: 0 when proven optimal.
     nodes
-        Branch-and-bound nodes of the MILP master solves, summed (0 when not counted).
+        Branch-and-bound nodes of the MILP master solves, summed, or the boxes the lattice
+        search explored (0 when not counted).
     """
 
     grades: dict[str, int]
