@@ -46,34 +46,40 @@ def _solve_or_none(problem: AllocationProblem, **kw):
         return None
 
 
-# "solutions" also cuts the failing points HiGHS passes on its way to each optimum.
-METHODS = ("highspy", "solutions")
+# "solutions" also cuts the failing points HiGHS passes on its way to each optimum;
+# "lattice" is the branch and bound on the grade lattice (no master, no cut pool).
+POOL_METHODS = ("highspy", "solutions")
+METHODS = POOL_METHODS + ("lattice",)
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_proven_optima_equal_brute_force_on_200_instances(method: str) -> None:
-    n_infeasible = n_cut = 0
+def test_proven_optima_equal_brute_force_on_200_instances() -> None:
+    # One enumeration per instance, every method checked against it.
+    n_infeasible = 0
+    n_cut = dict.fromkeys(METHODS, 0)
     largest = 0
     for seed in range(200):
         problem = _sized(seed)
         oracle = brute_force(problem)
-        result = _solve_or_none(problem, method=method)
-        assert (oracle is None) == (result is None), f"seed {seed}: feasibility disagrees"
         largest = max(largest, problem.n_assignments)
-        if oracle is None:
-            n_infeasible += 1
-            continue
-        assert result.optimal and result.status == "optimal" and result.gap == 0.0
-        assert result.cost == pytest.approx(oracle.cost, abs=1e-9), f"seed {seed}"
-        assert result.lower_bound == pytest.approx(result.cost, abs=1e-9)
-        idx = problem.indices_of(result.grades)
-        assert problem.min_probability(idx) >= problem.target
-        if problem.n_assignments <= 50_000:
-            assert result.grades in all_optima(problem), f"seed {seed}"
-        n_cut += result.cuts["no_good"] > 0
+        n_infeasible += oracle is None
+        optima = all_optima(problem) if oracle is not None and problem.n_assignments <= 50_000 else None
+        for method in METHODS:
+            result = _solve_or_none(problem, method=method)
+            assert (oracle is None) == (result is None), f"{method} seed {seed}: feasibility disagrees"
+            if oracle is None:
+                continue
+            assert result.optimal and result.status == "optimal" and result.gap == 0.0
+            assert result.cost == pytest.approx(oracle.cost, abs=1e-9), f"{method} seed {seed}"
+            assert result.lower_bound == pytest.approx(result.cost, abs=1e-9)
+            idx = problem.indices_of(result.grades)
+            assert problem.min_probability(idx) >= problem.target
+            if optima is not None:
+                assert result.grades in optima, f"{method} seed {seed}"
+            # The search did more than check its first point: cuts, or boxes branched.
+            n_cut[method] += result.nodes > 0 if method == "lattice" else result.cuts["no_good"] > 0
     assert largest >= 10**6
     assert n_infeasible >= 15
-    assert n_cut >= 40
+    assert min(n_cut.values()) >= 40, n_cut
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -118,12 +124,13 @@ def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     assert stopped >= 1, "the limit must actually stop some searches"
 
 
-def test_new_search_and_cvxpy_route_agree() -> None:
+@pytest.mark.parametrize("method", ("highspy", "lattice"))
+def test_new_search_and_cvxpy_route_agree(method: str) -> None:
     both = 0
     for seed in range(40):
         problem = random_problem(7000 + seed, n_parameters=(5, 12), n_components=(3, 6), n_grades=(3, 7),
                                  n_constraints=(1, 4), monotone_costs=bool(seed % 2), infeasible_fraction=0.15)
-        new = _solve_or_none(problem, method="highspy", time_limit=20.0)
+        new = _solve_or_none(problem, method=method, time_limit=20.0)
         try:
             old = _solve_or_none(problem, method="cvxpy", time_limit=20.0)
         except SolverError:
@@ -164,7 +171,7 @@ def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
         assert h[kt] >= max(c_nec, 3 * sufficient_variance_bound(target, 2.0))
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", POOL_METHODS)
 def test_search_cuts_never_remove_a_feasible_assignment(method: str) -> None:
     for seed in range(12):
         problem = random_problem(3000 + seed, monotone_costs=True, infeasible_fraction=0.0)
@@ -228,7 +235,7 @@ def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFi
 
 
 def test_unknown_method_is_one_clear_error() -> None:
-    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'solutions', 'cvxpy'"):
+    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'solutions', 'lattice', 'cvxpy'"):
         solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
 
 
