@@ -2,17 +2,20 @@
 
 Every figure comes from one process; where brute force can run (the paper case), the
 exact search is given as a ratio against it in the same run; elsewhere as wall time with
-the certificate (``optimal``, or the lower bound and gap at the time limit). The
-"before" columns run the cvxpy reference route (``method="cvxpy"``: the master rebuilt
-through cvxpy every iteration, one-direction cuts only) on the same instances.
+the certificate (``optimal``, or the lower bound and gap at the time limit). In the scaling
+table "after" is the lattice branch and bound (``method="lattice"``, ``auto``'s choice on
+these instances) and "before" the persistent HiGHS master (``method="highspy"``), on the
+same seeds in the same process, one instance after the other.
 
 Sections:
 
 * ``scaling``: ``random_problem`` with monotone costs, 6–8 grades per component,
   components 5 / 10 / 20 / 30 / 40 × constraints 6 / 24: median and max time, master
-  solves, nodes and cuts, how many were proven optimal, the worst gap.
+  solves, nodes (boxes for the lattice search) and cuts, how many were proven optimal,
+  the worst gap; the load average before each cell.
 * ``paper``: the shoe-last allocation problem at the critical pose (``design.allocate``'s
-  final constraint set), warm, against ``brute_force``.
+  final constraint set), warm: ``solve``'s default, the persistent master, the cvxpy route
+  and ``brute_force``.
 * ``robust``: the all-station case on the 20-component variant
   (``experiments/robust_many_components.py``), every pose round.
 * ``pareto``: the 13-target front (0.55 … 0.85) of that 20-component problem, one
@@ -98,25 +101,20 @@ def _summary(runs: list[dict[str, Any]], time_limit: float) -> dict[str, Any]:
 
 
 def bench_scaling(quick: bool, time_limit: float, before_limit: float) -> dict[str, Any]:
-    """The scaling table, after (persistent HiGHS) and before (cvxpy route, small sizes)."""
-    out: dict[str, Any] = {"after": {}, "before": {}}
+    """The scaling table: after (lattice search) and before (persistent master), same seeds."""
+    out: dict[str, Any] = {"after": {}, "before": {}, "after_method": "lattice", "before_method": "highspy"}
     for n_comp in COMPONENTS:
         for m in CONSTRAINTS:
             seeds = 3 if quick else (20 if (n_comp, m) == (20, 6) else 10)
             key = f"{n_comp}x{m}"
-            runs = [_run(scaling_instance(s, n_comp, m), "highspy", time_limit) for s in range(seeds)]
-            out["after"][key] = _summary(runs, time_limit)
-            row = out["after"][key]
-            print(f"after  {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
-                  f"{row['proven']}/{row['seeds']}  solves {row['median_solves']}  cuts {row['median_cuts']}  "
-                  f"worst gap {row['worst_gap']}", flush=True)
-            if n_comp <= 10:
-                b_seeds = 3 if quick else 5
-                runs = [_run(scaling_instance(s, n_comp, m), "cvxpy", before_limit) for s in range(b_seeds)]
-                out["before"][key] = _summary(runs, before_limit)
-                row = out["before"][key]
-                print(f"before {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
-                      f"{row['proven']}/{row['seeds']}", flush=True)
+            for side, method, limit in (("before", "highspy", before_limit), ("after", "lattice", time_limit)):
+                load = _load()
+                runs = [_run(scaling_instance(s, n_comp, m), method, limit) for s in range(seeds)]
+                out[side][key] = {**_summary(runs, limit), "load_before": load}
+                row = out[side][key]
+                print(f"{side:6s} {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
+                      f"{row['proven']}/{row['seeds']}  solves {row['median_solves']}  nodes {row['median_nodes']}  "
+                      f"worst gap {row['worst_gap']}  load {load[0]}", flush=True)
     return out
 
 
@@ -140,13 +138,17 @@ def bench_paper(repeats: int = 5) -> dict[str, Any]:
         return min(times), res
 
     t_new, r_new = best_of(lambda: solve(problem))
+    t_master, r_master = best_of(lambda: solve(problem, method="highspy"))
     t_old, r_old = best_of(lambda: solve(problem, method="cvxpy"))
     t_bf, r_bf = best_of(lambda: brute_force(problem))
     return {
         "components": problem.n_components, "assignments": problem.n_assignments,
         "constraints": problem.n_constraints, "cost": r_new.cost, "optimal": r_new.optimal,
         "same_cost_as_brute_force": abs(r_new.cost - r_bf.cost) <= 1e-9 * max(1.0, abs(r_bf.cost)),
-        "seconds": t_new, "solves": r_new.iterations, "cuts": r_new.cuts,
+        "seconds": t_new, "solver": r_new.solver, "solves": r_new.iterations, "nodes": r_new.nodes,
+        "cuts": r_new.cuts,
+        "master_seconds": t_master, "master_solves": r_master.iterations,
+        "ratio_master_over_search": t_master / t_new,
         "cvxpy_route_seconds": t_old, "cvxpy_route_solves": r_old.iterations,
         "brute_force_seconds": t_bf,
         "ratio_brute_over_search": t_bf / t_new, "ratio_cvxpy_over_search": t_old / t_new,
@@ -197,36 +199,40 @@ def readme_block(record: dict[str, Any]) -> str:
     paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
     after, before = record["scaling"]["after"], record["scaling"]["before"]
     limit = next(iter(after.values()))["time_limit_s"]
-    b_limit = next(iter(before.values()))["time_limit_s"] if before else float("nan")
+    b_limit = next(iter(before.values()))["time_limit_s"]
+    loads = [row["load_before"][0] for row in list(after.values()) + list(before.values())]
     assignments = f"{paper['assignments']:,d}".replace(",", " ")
     prose = (
         "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
-        f"average {record['scaling']['load_before'][0]:.1f} at the start of the table; "
+        f"average {min(loads):.1f}–{max(loads):.1f} during the table on 2 cores; "
         "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in "
-        f"{paper['seconds'] * 1000:.0f} ms warm ({paper['solves']} master solves), "
+        f"{paper['seconds'] * 1000:.0f} ms warm by `solve`'s default (the lattice search, {paper['nodes']} boxes), "
         f"{paper['ratio_brute_over_search']:.1f}× faster than brute force over its "
         f"{assignments} assignments in the same run "
-        f"({paper['brute_force_seconds'] * 1000:.0f} ms) and {paper['ratio_cvxpy_over_search']:.1f}× faster than "
-        f"the cvxpy route ({paper['cvxpy_route_seconds'] * 1000:.0f} ms). The robust all-station case with 20 "
-        f"per-station components takes {robust['solve_total_s']:.1f} s of exact search over its "
+        f"({paper['brute_force_seconds'] * 1000:.0f} ms), {paper['ratio_master_over_search']:.1f}× faster than the "
+        f"persistent master ({paper['master_seconds'] * 1000:.0f} ms) and {paper['ratio_cvxpy_over_search']:.1f}× "
+        f"faster than the cvxpy route ({paper['cvxpy_route_seconds'] * 1000:.0f} ms). The robust all-station "
+        f"case with 20 per-station components (persistent master, cuts carried over the pose rounds) takes "
+        f"{robust['solve_total_s']:.1f} s of exact search over its "
         f"{robust['pose_rounds']} pose rounds; the 13-target Pareto front of that problem "
         f"{pareto['seconds']:.1f} s with one cut pool ({pareto['solves']} master solves, "
         f"{'all' if pareto['all_optimal'] else 'not all'} proven optimal)."
     )
     lines = textwrap.wrap(prose, width=90) + [
         "",
-        f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance",
-        f"(before: the cvxpy route, {b_limit:g} s, 5 seeds):",
+        f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance;",
+        f"after: the lattice search, before: the persistent master ({b_limit:g} s), same seeds:",
         "",
-        "| components | constraints | median s | max s | proven | master solves | cuts | worst gap | before: median s | before: proven |",
+        "| components | constraints | median s | max s | proven | boxes | worst gap | before: median s | before: proven | before: worst gap |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in after.items():
         n_comp, m = key.split("x")
         old = before.get(key)
-        old_text = f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']}" if old else "– | –"
+        old_text = (f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']} | {_gap(old['worst_gap'])}"
+                    if old else "– | – | –")
         lines.append(f"| {n_comp} | {m} | {row['median_s']:.2f} | {row['max_s']:.2f} | {row['proven']}/{row['seeds']} | "
-                     f"{row['median_solves']:g} | {row['median_cuts']:g} | {_gap(row['worst_gap'])} | {old_text} |")
+                     f"{row['median_nodes']:g} | {_gap(row['worst_gap'])} | {old_text} |")
     return "\n".join(lines) + "\n"
 
 
@@ -235,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="3 seeds per cell")
     parser.add_argument("--sections", default="paper,robust,pareto,scaling")
     parser.add_argument("--time-limit", type=float, default=10.0, help="per instance, after (s)")
-    parser.add_argument("--before-limit", type=float, default=20.0, help="per instance, cvxpy route (s)")
+    parser.add_argument("--before-limit", type=float, default=10.0, help="per instance, persistent master (s)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--readme", action="store_true", help="print the README text of the record and stop")
     args = parser.parse_args(argv)
