@@ -158,7 +158,8 @@ class _BoxLP:
         mu = np.maximum(-dual, 0.0)  # HiGHS: ≤-rows of a minimisation have non-positive duals
         if not np.any(mu > 0):
             return []
-        return [(self.costs + mu @ self.A, -float(mu.sum()))]
+        # The rows hold up to 1 + _SLACK for passing points, hence the constant.
+        return [(self.costs + mu @ self.A, -(1.0 + _SLACK) * float(mu.sum()))]
 
 
 def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarray,
