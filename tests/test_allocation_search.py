@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -107,10 +108,12 @@ def _hard(seed: int) -> AllocationProblem:
 @pytest.mark.parametrize("method", METHODS)
 def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     stopped = 0
-    for seed in (2, 3, 4, 5, 7):
+    # Two limits: at 1 ms every method stops whatever the machine's speed; at 20 ms some finish.
+    oracles = {seed: brute_force(_hard(seed)) for seed in (2, 3, 4, 5, 7)}
+    for seed, limit in itertools.product(oracles, (0.02, 0.001)):
         problem = _hard(seed)
-        oracle = brute_force(problem)
-        res = solve(problem, method=method, time_limit=0.02)
+        oracle = oracles[seed]
+        res = solve(problem, method=method, time_limit=limit)
         # The incumbent is always a passing assignment; the bound is below the optimum.
         assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
         assert res.lower_bound <= oracle.cost + 1e-9 <= res.cost + 2e-9, f"seed {seed}"
