@@ -133,7 +133,7 @@ def test_time_limited_lattice_run_reports_progress_and_a_valid_certificate() -> 
     assert 0.0 < res.gap < 1.0 and res.lower_bound < res.cost
     assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
     assert states and all(s["lower_bound"] <= s["upper_bound"] + 1e-9 for s in states)
-    assert {"elapsed_s", "nodes", "master_solves", "cuts"} <= set(states[-1])
+    assert {"elapsed_s", "nodes", "evaluations", "master_solves", "cuts"} <= set(states[-1])
     # The bound never falls: it is the smallest bound of the open boxes, which only rise.
     bounds = [s["lower_bound"] for s in states]
     assert all(b2 >= b1 - 1e-9 for b1, b2 in zip(bounds, bounds[1:]))

@@ -226,7 +226,8 @@ def lattice_search(
         Wall-clock limit (s).
     progress
         Called about twice a second with the search state (``elapsed_s``,
-        ``lower_bound``, ``upper_bound``, ``nodes``, ``open``; ``master_solves`` 0 and
+        ``lower_bound``, ``upper_bound``, ``nodes``, ``open``, ``evaluations`` (assignments
+        whose probability was computed); ``master_solves`` 0 and
         ``cuts`` for the same display as the master-based search).
 
     Returns
@@ -375,7 +376,8 @@ def lattice_search(
         if progress is not None and now - last_report >= _REPORT_EVERY:
             last_report = now
             progress({"elapsed_s": now - start, "lower_bound": heap[0][0] if heap else best_cost,
-                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "master_solves": 0,
+                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "evaluations": evaluations,
+                      "master_solves": 0,
                       "cuts": dict(counts)})
 
     lower = best_cost if (status == "optimal" or not heap) else min(best_cost, heap[0][0])
