@@ -21,6 +21,7 @@ import numpy as np
 from allocator.errors import AllocatorError, InfeasibleError
 from allocator.model.machine import Machine
 from allocator.prob import wilson_interval
+from allocator.synthesis.checks import check_samples, check_seed
 
 __all__ = ["DRAW_PIECE", "MachineSpec", "mc_chunk", "pareto_front", "pareto_target", "plan_chunks", "simulate_mc"]
 
@@ -164,10 +165,8 @@ def simulate_mc(
     from allocator.model.tolerances import resolve_grades
     from allocator.synthesis.montecarlo import MonteCarloEstimate
 
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise AllocatorError(f"seed: found {seed!r}; allowed: a non-negative integer")
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
+    check_seed(seed)
+    check_samples(samples)
     start = time.perf_counter()
     assignment = resolve_grades(machine, grades)
     st = error_model(machine, station).station.name

@@ -55,6 +55,7 @@ from allocator.kinematics.errormodel import error_model
 from allocator.model.machine import Machine, Station
 from allocator.model.tolerances import resolve_grades, scales
 from allocator.prob import ball_probability
+from allocator.synthesis.checks import check_seed
 from allocator.synthesis.montecarlo import transform_for
 
 stats = _lazy_module("scipy.stats")
@@ -149,8 +150,7 @@ class ImportanceEstimate:
 def _check(samples: int, seed: int, margin: float, radius: float) -> None:
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 2:
         raise AllocatorError(f"samples: found {samples!r}; allowed: an integer >= 2")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise AllocatorError(f"seed: found {seed!r}; allowed: a non-negative integer")
+    check_seed(seed)
     if not (isinstance(margin, (int, float)) and 0.0 <= margin < 1.0):
         raise AllocatorError(f"margin: found {margin!r}; allowed: a number in [0, 1)")
     if not (isinstance(radius, (int, float, np.floating)) and math.isfinite(radius) and radius > 0):

@@ -41,6 +41,7 @@ from allocator.model.tolerances import resolve_grades, scales, variances
 from allocator.kinematics.errormodel import error_model
 from allocator.model.correlations import machine_correlation
 from allocator.model.distributions import SHAPES, from_standard_normal
+from allocator.synthesis.checks import check_samples, check_seed
 
 METHODS = ("mc", "qmc", "paper")
 DISTRIBUTIONS = ("model", "normal", "uniform")
@@ -216,8 +217,7 @@ def simulate(
     """
     if method not in METHODS:
         raise AllocatorError(f"method {method!r}; allowed: {', '.join(METHODS)}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise AllocatorError(f"seed: found {seed!r}; allowed: a non-negative integer")
+    check_seed(seed)
     if method != "paper" and (isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1):
         raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
     assignment = resolve_grades(machine, grades)
@@ -355,8 +355,7 @@ def machine_yield(
     """
     if (pose is None) == (poses is None):
         raise AllocatorError("machine_yield: give exactly one of pose (every station) or poses (one per station)")
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
+    check_samples(samples)
     assignment = resolve_grades(machine, grades)
     sc = scales(machine, assignment, "normal" if distribution == "model" else distribution)
     params = [p for p in machine.parameters if p in sc]

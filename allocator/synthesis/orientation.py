@@ -29,6 +29,7 @@ from allocator.kinematics.errormodel import error_model
 from allocator.model.machine import Machine, Station
 from allocator.model.tolerances import resolve_grades, scales
 from allocator.prob import ball_probability, wilson_interval
+from allocator.synthesis.checks import check_samples, check_seed
 from allocator.synthesis.exact import (
     DEFAULT_RADIUS, CriticalPose, Grades, _check_radius, _grid, _sandwich, parameter_covariance,
     probabilities_on_poses,
@@ -197,10 +198,8 @@ def joint_monte_carlo(
     """
     radius = _check_radius(radius)
     theta = check_angle_limit(angle_limit)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise AllocatorError(f"seed: found {seed!r}; allowed: a non-negative integer")
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise AllocatorError(f"samples: found {samples!r}; allowed: a positive integer")
+    check_seed(seed)
+    check_samples(samples)
     start = time.perf_counter()
     assignment = resolve_grades(machine, grades)
     model = error_model(machine, station)
