@@ -115,6 +115,19 @@ def test_report_on_a_machine_with_costs(tmp_path: Path, capsys) -> None:
         assert f"({rel})" in report
     _numbers_agree(report, results)
     assert not list(out.glob(".staging-*"))
+    # The error-shape comparison: one Gaussian exact P (the library's, at that scheme's
+    # critical pose) against Monte Carlo for each shape, every row in the report.
+    shapes = results["distributions"]
+    from allocator import load_model, synthesis
+
+    exact = synthesis.probability(load_model(model), shapes["scheme"], station=shapes["station"],
+                                  pose=shapes["pose"], radius=0.03)
+    assert set(shapes["rows"]) == {"normal", "uniform", "truncated_normal", "model file"}
+    for label, row in shapes["rows"].items():
+        assert row["exact"] == pytest.approx(exact, abs=1e-12)
+        assert row["ci"][0] <= row["monte_carlo"] <= row["ci"][1]
+        assert f"| {label} | {exact:.4f} | {row['monte_carlo']:.4f} " in report
+    assert "What the Gaussian assumption costs" in report
 
 
 def test_report_without_cost_models_says_why_in_one_line(tmp_path: Path) -> None:

@@ -22,8 +22,8 @@ from ..errors import AllocatorError
 from ..model import load_model
 from ..model.machine import Machine
 from . import paper
-from .sections import (grade_cost_table, machine_yield_section, orientation_analysis, sensitivity_analysis,
-                       workspace_analysis)
+from .sections import (distribution_comparison, distribution_markdown, grade_cost_table, machine_yield_section,
+                       orientation_analysis, sensitivity_analysis, workspace_analysis)
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
 
@@ -280,6 +280,10 @@ def reproduce(
                                         samples=200_000, seed=seed)
     yield_sec = machine_yield_section(machine, robust.grades, radius=radius,
                                       samples=min(mc_samples, 200_000), seed=seed)
+    # The optimum's grades drawn with each error shape, against the one Gaussian exact P.
+    shapes = (distribution_comparison(machine, best.grades, station=best.critical.station, pose=best.critical.pose,
+                                      radius=radius, samples=min(mc_samples, 200_000), seed=seed).data
+              if mc_samples else None)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     targets = list(np.round(np.linspace(0.55, 0.85, 13), 4))
     front = pareto_front(problem, targets)
@@ -290,7 +294,7 @@ def reproduce(
     results["allocation"] = {
         "paper_setting": best.to_dict(), "robust_all_stations": robust.to_dict(),
         "robust_machine_yield": yield_mc, "machine_yield": yield_sec.data, "machine_yield_text": yield_sec.text,
-        "pareto": [p.to_dict() for p in front], "schemes": scheme_points,
+        "pareto": [p.to_dict() for p in front], "schemes": scheme_points, "distributions": shapes,
     }
     log(f"  optimum {_grades(best.grades)}: cost {best.cost:.1f}, P {best.probability:.4f}"
         f" ({'proven optimal' if best.optimal else 'not proven optimal'})")
@@ -456,6 +460,9 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         "",
         results["allocation"].get("machine_yield_text", ""),
         "",
+        *((["### What the Gaussian assumption costs (the optimum's grades)", "",
+            *distribution_markdown(results["allocation"]["distributions"]), ""])
+          if results["allocation"].get("distributions") else []),
         f"![Pareto]({f['pareto']})",
         "",
         "The Pareto figure: the least cost for each probability target (staircase), the named schemes, the target "

@@ -305,6 +305,28 @@ def distribution_comparison(
                      f"| {r['difference']:+.4f} |")
     lines.append("  model file shapes: " + ", ".join(f"{c}: {d}" for c, d in own.items()))
     return Section(data, "\n".join(lines))
+
+
+def distribution_markdown(data: Mapping[str, Any]) -> list[str]:
+    """The report's lines for :func:`distribution_comparison` data (a paragraph and a table)."""
+    rows = data["rows"]
+    exact = next(iter(rows.values()))["exact"]
+    samples = next(iter(rows.values()))["samples"]
+    lines = [
+        f"Every error shape has the grade's σ = t/6, so the first-order exact P sees one covariance and is one "
+        f"number, {exact:.4f} (station {data['station']}, {_fmt_pose(data['pose'])}, r = {data['radius']:g} mm). "
+        f"Monte Carlo on the nonlinear chain ({samples:,d} draws, seed {data['seed']}) with every component normal, "
+        f"uniform, truncated normal, and with the model file's own shapes shows what the Gaussian assumption costs:",
+        "",
+        "| shape | exact P (Gaussian, first order) | Monte Carlo P [95 % CI] | Monte Carlo − exact |",
+        "|---|---|---|---|",
+    ]
+    for label, r in rows.items():
+        lines.append(f"| {label} | {r['exact']:.4f} | {r['monte_carlo']:.4f} [{r['ci'][0]:.4f}, {r['ci'][1]:.4f}] | "
+                     f"{r['difference']:+.4f} |")
+    return lines
+
+
 YIELD_SENTENCE = (
     "A buyer of the machine should look at the machine yield: one machine carries one draw of "
     "the errors, and it is accepted only if every station is within r at once. A buyer of its "

@@ -22,7 +22,8 @@ from allocator.model import load_model
 from allocator.model.machine import Machine
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import StagedFolder, write_json, write_text
-from allocator.report.sections import grade_cost_table, orientation_analysis, sensitivity_analysis, workspace_analysis
+from allocator.report.sections import (distribution_comparison, distribution_markdown, grade_cost_table,
+                                       orientation_analysis, sensitivity_analysis, workspace_analysis)
 from allocator.synthesis import montecarlo
 
 DEFAULT_TARGET = 0.667
@@ -130,6 +131,15 @@ def study(
         schemes = scheme_synthesis(machine, radius=radius, seed=seed, mc_samples=mc_samples)
         for name, row in schemes.items():
             log(f"  {name:16s} exact P {row['exact']:.4f} at station {row['critical']['station']}")
+        shapes = None
+        if mc_samples and schemes:
+            # At the budget scheme's critical pose (else the first scheme's): the same grades
+            # drawn with each error shape, against the one Gaussian exact P.
+            name = machine.budget.scheme if machine.budget.scheme in schemes else next(iter(schemes))
+            crit = schemes[name]["critical"]
+            shapes = distribution_comparison(machine, name, station=crit["station"], pose=crit["pose"],
+                                             radius=radius, samples=min(mc_samples, 200_000), seed=seed).data
+            shapes["scheme"] = name
         log("least-cost allocation ...")
         allocation, alloc_figs = _allocation(machine, fig_dir, target=target, radius=radius, seed=seed,
                                              mc_samples=mc_samples)
@@ -138,7 +148,8 @@ def study(
         figs = {**ws.figures, **orient.figures, **sens.figures, **alloc_figs}
         results.update(workspace=ws.data, workspace_text=ws.text, orientation=orient.data,
                        orientation_text=orient.text, sensitivity=sens.data,
-                       sensitivity_text=sens.text, schemes=schemes, allocation=allocation,
+                       sensitivity_text=sens.text, schemes=schemes, distributions=shapes,
+                       allocation=allocation,
                        figures={k: str(Path(v).relative_to(stage)) for k, v in figs.items()})
         results["elapsed_s"] = time.perf_counter() - t0
         write_json(stage / "results.json", results)
@@ -209,6 +220,9 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
         lines.append(f"| {name} | {_grades(r['grades'])} | {cost} | {r['critical']['station']} | "
                      f"{_pose(r['critical']['pose'])} | {r['exact']:.4f} | {mc_text} | "
                      f"{'yes' if r['exact'] >= target else 'no'} |")
+    if results.get("distributions"):
+        lines += ["", f"### What the Gaussian assumption costs (scheme {results['distributions']['scheme']})", "",
+                  *distribution_markdown(results["distributions"])]
     lines += ["", "## 5. Least-cost grades", ""]
     alloc = results["allocation"]
     if "skipped" in alloc:
