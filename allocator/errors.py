@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterable
 
 
 class AllocatorError(Exception):
@@ -39,6 +39,36 @@ class InfeasibleError(AllocatorError):
 
 class SolverError(AllocatorError):
     """An optimisation solver failed or hit a limit."""
+
+
+def did_you_mean(word: Any, options: Iterable[Any]) -> str:
+    """``"; did you mean 'way2'?"`` for the closest of ``options`` to ``word``, else ``""``.
+
+    Parameters
+    ----------
+    word
+        What was given.
+    options
+        What is allowed.
+
+    Returns
+    -------
+    str
+        A suffix for an error line (empty when nothing is close).
+    """
+    import difflib
+
+    text = str(word).strip()
+    names = [str(o) for o in options]
+    lower = {n.lower(): n for n in names}
+    close = difflib.get_close_matches(text.lower(), list(lower), n=1, cutoff=0.6)
+    if not close:
+        # An unambiguous prefix ('prim' for 'primary') is as good a guess.
+        starts = [n for n in names if text and n.lower().startswith(text.lower())]
+        close = [starts[0].lower()] if len(starts) == 1 else []
+    if not close or lower[close[0]] == text:
+        return ""
+    return f"; did you mean {lower[close[0]]!r}?"
 
 
 def _show(value: Any) -> str:

@@ -204,21 +204,32 @@ def _stop(*args, **kwargs):
     raise Reached
 
 
-def mutate_argv(argv: list[str], r: "Draws") -> list[str]:
+ALWAYS_BAD = {"", " ", "nan", "inf", "-inf", "1e400", "100000000000000000000", "z=nan,x=0,c=0", "z=inf,x=0,c=0",
+              "z=350,x=-150,c=198,c=10"}
+"""Values no option but a folder name may take: a command line holding one must be refused."""
+
+
+def mutate_argv(argv: list[str], r: "Draws") -> tuple[list[str], bool]:
+    """A mutated command line, and whether it must be refused (it holds an ALWAYS_BAD value)."""
     argv = list(argv)
     kind = r.choice(("value", "value", "add", "drop", "command", "positional"))
     values = [i for i, a in enumerate(argv) if i > 0 and not a.startswith("--")]
+    must_fail = False
     if kind == "value" and values:
-        argv[r.choice(values)] = r.choice(OPTION_VALUES)
+        i = r.choice(values)
+        argv[i] = r.choice(OPTION_VALUES)
+        must_fail = argv[i] in ALWAYS_BAD and (argv[i - 1] != "--out" or not argv[i].strip())
     elif kind == "add":
-        argv += [r.choice(EXTRA_OPTIONS), r.choice(OPTION_VALUES)]
+        option, value = r.choice(EXTRA_OPTIONS), r.choice(OPTION_VALUES)
+        argv += [option, value]
+        must_fail = value in ALWAYS_BAD and (option != "--out" or not value.strip())
     elif kind == "drop" and len(argv) > 1:
         del argv[r.int(1, len(argv) - 1)]
     elif kind == "command":
         argv[0] = r.choice(("chek", "simulat", "allocat", "repro", "", "-h x", "analyse"))
     else:
         argv.insert(1, r.choice(("shoe_last", "extra", "--json")))
-    return argv
+    return argv, must_fail
 
 
 # -- running one case ------------------------------------------------------------------------
@@ -335,10 +346,13 @@ def argv_case(tmp: Path, model: str, r: "Draws") -> tuple[str, str | None, str]:
     base = r.choice(BASE_ARGV)
     pose = POSES[model] or "x=0,y=0,z=0,a=0,c=0"
     argv = [a.format(m=model, pose=pose, out=str(tmp / "out")) for a in base]
-    argv = mutate_argv(argv, r)
+    argv, must_fail = mutate_argv(argv, r)
     with heavy_work_stubbed():
         rc, err = run_cli(argv)
-    return f"argv/{base[0]}", verdict(rc, err), f"{argv}\n{err}"
+    bad = verdict(rc, err)
+    if bad is None and must_fail and rc == 0:
+        bad = "accepted a value no option allows"
+    return f"argv/{base[0]}", bad, f"{argv}\n{err}"
 
 
 # -- the test in the suite --------------------------------------------------------------------

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -31,8 +32,16 @@ __all__ = [
 _DEFAULT_WHERE = "<cost model>"
 
 
+_LARGEST = 1e15
+"""Largest cost or cost parameter accepted: sums and powers of larger ones overflow."""
+
+
 def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return False
+    if isinstance(value, numbers.Integral):
+        return abs(value) <= _LARGEST  # compared as ints: float() of a 400-digit int overflows
+    return math.isfinite(value) and abs(value) <= _LARGEST
 
 
 def _check(where: str, key: str, value: Any, ok: bool, allowed: str) -> None:
@@ -200,20 +209,67 @@ _PARAMS: dict[str, tuple[str, ...]] = {
 }
 
 
+_GRADE_KEY = re.compile(r"-?(0|[1-9][0-9]{0,5})")
+"""A grade key exactly as written: ASCII digits, an optional minus, no padding or leading
+zeros (so "5", " 5 " and "05" cannot be three spellings of one grade)."""
+
+
 def _table_from(raw: Any, where: str) -> dict[int, float]:
     if not isinstance(raw, Mapping):
         raise ModelError(where, "costs", raw, "a table grade -> cost")
     out: dict[int, float] = {}
     for key, value in raw.items():
         # Model files (TOML) only allow string keys, so "6" means grade 6.
-        if isinstance(key, str) and key.strip().lstrip("-").isdigit():
+        if isinstance(key, str) and _GRADE_KEY.fullmatch(key):
             grade = int(key)
         elif isinstance(key, int) and not isinstance(key, bool):
             grade = key
         else:
-            raise ModelError(where, "costs", key, "integer grades as keys (e.g. \"6\" = 4.5)")
+            raise ModelError(where, "costs", key, "integer grades as keys, written plainly (e.g. \"6\" = 4.5)")
+        if grade in out:
+            raise ModelError(where, f"costs.{key}", key, f"each grade once (grade {grade} is already tabled)")
         out[grade] = value
     return out
+
+
+def check_cost_covers(model: CostModel, grades: tuple[int, int], rules: Any, *, where: str) -> None:
+    """Check that ``model`` prices every grade of ``grades`` (inclusive) with a finite cost >= 0.
+
+    Parameters
+    ----------
+    model
+        The component's cost model.
+    grades
+        The component's ``(tightest, loosest)`` grades.
+    rules
+        The component's governing rules; the first one's tolerance prices continuous models.
+    where
+        Location for error messages.
+
+    Raises
+    ------
+    ModelError
+        Naming the first grade without a cost, or with a cost that is not finite and >= 0.
+    """
+    from allocator.model import standards
+
+    lo, hi = grades
+    if isinstance(model, CostTable):
+        missing = [g for g in range(lo, hi + 1) if g not in model.costs]
+        if missing:
+            raise ModelError(where, "costs", f"no cost for grade(s) {', '.join(map(str, missing))}",
+                             f"a cost for every grade of the component's range {lo}..{hi}")
+        return
+    rule = rules[0]
+    for g in range(lo, hi + 1):
+        t_um = standards.tolerance_um(rule.table, rule.size, g, module_mm=rule.module)
+        try:
+            c = model.cost(g, t_um)
+        except OverflowError:
+            c = math.inf
+        if not (math.isfinite(c) and c >= 0):
+            raise ModelError(where, "model", f"cost {c!r} at grade {g} (t = {t_um:g} µm)",
+                             "parameters giving a finite cost >= 0 at every grade of the range")
 
 
 def cost_model_from_dict(d: Mapping[str, Any], *, where: str) -> CostModel:

@@ -38,7 +38,7 @@ def component_cost(component: Component, grade: int) -> float:
     if component.cost is None:
         raise AllocatorError(
             f"component {component.name!r} has no cost model; allowed: add cost = {{ model = \"table\" | "
-            "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... }} to its table in the model file"
+            "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... } to its table in the model file"
         )
     from allocator.model import standards
 

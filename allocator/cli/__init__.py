@@ -1,7 +1,13 @@
 """The ``allocator`` command line. Each sub-command lives in its own module and only
-composes library calls; bad input ends with one line on stderr and exit code 2."""
+composes library calls; bad input ends with one line on stderr and exit code 2, an
+interrupt (Ctrl-C, SIGTERM) with one line and 130 / 143, and output folders are written
+whole or not at all."""
 
 from __future__ import annotations
+
+# The interrupt handlers go in before anything heavy is imported, so that Ctrl-C while the
+# numerical libraries load ends in one line as well.
+from . import interrupts  # noqa: I001
 
 import argparse
 import sys
@@ -22,8 +28,9 @@ EPILOG = """examples:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import allocation_cmd, analysis_cmd, check_cmd, report_cmd, reproduce_cmd, simulate_cmd
+    from .parser import Parser, add_common_flags
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="allocator",
         description="Geometric error models, accuracy synthesis and least-cost precision-grade allocation for machine tools.",
         epilog=EPILOG,
@@ -32,30 +39,55 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in (check_cmd, analysis_cmd, simulate_cmd, allocation_cmd, report_cmd, reproduce_cmd):
         module.register(sub)
+    add_common_flags(list(sub.choices.values()))
     return parser
 
 
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; arguments left over are reported by the sub-command they were given to."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        owner = sub.choices.get(getattr(args, "command", None)) if sub else None
+        (owner or parser).error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``allocator`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("default")
-            return int(args.func(args) or 0)
-    except AllocatorError as exc:
-        print(f"allocator: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"allocator: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("allocator: interrupted", file=sys.stderr)
-        return 130
+    """Entry point of the ``allocator`` console script; returns the exit code."""
+    with interrupts.handled():
+        try:
+            parser = build_parser()
+            try:
+                args = parse(parser, argv)
+            except SystemExit as exc:  # --help and --version end here
+                return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+            if not getattr(args, "func", None):
+                parser.print_help()
+                return 2
+            from .common import run_command
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("default")
+                return int(run_command(args) or 0)
+        except AllocatorError as exc:
+            print(f"allocator: error: {_one_line(str(exc))}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"allocator: error: {where}{exc.strerror or exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("allocator: interrupted", file=sys.stderr)
+            return 130
+        except interrupts.Terminated:
+            print("allocator: terminated", file=sys.stderr)
+            return 143
+    return 2  # pragma: no cover - every path above returns
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":  # pragma: no cover

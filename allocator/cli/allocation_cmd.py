@@ -14,6 +14,7 @@ from allocator import synthesis
 from ..allocation import best_probability_within_budget, pareto_front
 from ..errors import AllocatorError
 from allocator.synthesis import orientation
+from .parser import parse_float, parse_int
 from .common import (
     add_angle_limit, add_grid, add_model, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
 )
@@ -62,23 +63,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_pareto)
 
 
-class _Progress:
-    """One stderr line per second once a search has run for two seconds (stdout stays JSON)."""
+def _check_inputs(machine, args: argparse.Namespace, poses) -> None:
+    """Names in --pose and --reference exist: checked before any search starts."""
+    from allocator.model.tolerances import resolve_grades
 
-    def __init__(self, what: str) -> None:
-        self.what, self.last = what, 0.0
-
-    def __call__(self, state: dict) -> None:
-        t = state["elapsed_s"]
-        if t < 2.0 or t - self.last < 1.0:
-            return
-        self.last = t
-        lb, ub = state["lower_bound"], state["upper_bound"]
-        where = "".join(f", {k} {state[k]:g}" for k in ("target", "pose_round") if k in state)
-        gap = (ub - lb) / abs(ub) if ub else 0.0
-        sys.stderr.write(f"{self.what}{where}: {t:.1f} s, {state['master_solves']} master solves, "
-                         f"{sum(state['cuts'].values())} cuts, best {ub:.6g}, lower bound {lb:.6g} (gap {100 * gap:.2f} %)\n")
-        sys.stderr.flush()
+    for pose in poses or []:
+        machine.pose_vector(pose)
+    if args.reference:
+        resolve_grades(machine, args.reference)
 
 
 def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
@@ -87,14 +79,15 @@ def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
 
 def run_allocate(args: argparse.Namespace) -> int:
     machine = load(args)
-    if not 0 < args.target < 1:
-        raise AllocatorError(f"--target: found {args.target}; allowed: a probability strictly between 0 and 1")
     grid = parse_grid(args.grid, machine)
     theta = angle_limit_from_args(args)
+    poses = _poses(args)
+    stations = [machine.station(s).name for s in args.station] if args.station else None
+    _check_inputs(machine, args, poses)
     res = design.allocate(
-        machine, target=args.target, radius=args.radius, stations=args.station, poses=_poses(args),
+        machine, target=args.target, radius=args.radius, stations=stations, poses=poses,
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
-        mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta, progress=_Progress("allocate"),
+        mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta, progress=args.progress_line.search("allocate"),
     )
     res.comparisons = design.compare_schemes(machine, res, args.radius, grid)
     data = res.to_dict()
@@ -105,7 +98,7 @@ def run_allocate(args: argparse.Namespace) -> int:
     what = (f"P(e_v <= {args.radius:g} mm)" if theta is None else
             f"P(e_v <= {args.radius:g} mm) * P(deviation <= {theta * 1e6:g} urad)")
     lines = [
-        f"least-cost grades for {what} >= {args.target:g}"
+        f"least-cost grades for {what} >= {args.target:.10g}"
         f" ({'every station' if args.robust else 'stations ' + ', '.join(sorted({s for s, _ in res.constraints}))}):",
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
@@ -130,31 +123,57 @@ def run_allocate(args: argparse.Namespace) -> int:
                  + (", joint bound):" if theta is not None else "):"))
     for name, c in res.comparisons.items():
         bound = c["probability"] if theta is None else c["joint_bound"]
-        ok = "meets" if bound >= args.target else "fails"
+        meets = bound >= args.target
+        # A cheaper scheme that fails the target is no saving: say what it lacks instead.
+        verdict = (f"meets; optimum saves {c['cost'] - res.cost:+.1f}" if meets else
+                   f"fails the target (costs {c['cost'] - res.cost:+.1f} against the optimum)")
         lines.append(f"    {name:16s} cost {c['cost']:8.1f}  P {c['probability']:.4f}  "
-                     + ("" if theta is None else f"bound {c['joint_bound']:.4f}  ") + f"{ok}; "
-                     f"optimum saves {c['cost'] - res.cost:+.1f}")
+                     + ("" if theta is None else f"bound {c['joint_bound']:.4f}  ") + verdict)
     emit(args, data, "\n".join(lines), "allocate")
     return 0
 
 
+MAX_TARGETS = 1000
+"""Most targets of one --targets (each is an exact search)."""
+
+TARGET_CEILING = 1.0 - 1e-9
+"""Targets at or above this cannot be told from 1 at the probabilities' accuracy."""
+
+
 def _targets(text: str) -> list[float]:
+    allowed = (f"LO:HI:N with 0 < LO <= HI < {TARGET_CEILING} and 1 <= N <= {MAX_TARGETS}, "
+               "or a comma-separated list of probabilities, e.g. 0.5:0.9:9 or 0.6,0.7")
     try:
         if ":" in text:
             lo, hi, n = text.split(":")
-            values = list(np.linspace(float(lo), float(hi), int(n)))
+            lo_, hi_, n_ = parse_float(lo), parse_float(hi), parse_int(n)
+            if not (1 <= n_ <= MAX_TARGETS and lo_ <= hi_):
+                raise ValueError
+            values = [float(v) for v in np.linspace(lo_, hi_, n_)]
         else:
-            values = [float(t) for t in text.split(",")]
-    except ValueError:
-        raise AllocatorError(f"--targets: found {text!r}; allowed: LO:HI:N or a comma-separated list of probabilities") from None
-    if not values or not all(0 < t < 1 for t in values):
-        raise AllocatorError(f"--targets: found {values}; allowed: probabilities strictly between 0 and 1")
+            values = [parse_float(t) for t in text.split(",")]
+    except (ValueError, OverflowError):
+        raise AllocatorError(f"--targets: found {text!r}; allowed: {allowed}") from None
+    if not values or len(values) > MAX_TARGETS or not all(0 < t < TARGET_CEILING for t in values):
+        raise AllocatorError(f"--targets: found {text!r}; allowed: {allowed}")
     return values
 
 
+def _budgets(text: str) -> list[float]:
+    try:
+        budgets = [parse_float(b) for b in text.split(",")]
+    except (ValueError, OverflowError):
+        budgets = []
+    if not budgets or not all(0 <= b <= 1e15 for b in budgets):
+        raise AllocatorError(f"--budgets: found {text!r}; allowed: a comma-separated list of finite costs >= 0, "
+                             "e.g. 5000,8000")
+    return budgets
+
+
 def run_pareto(args: argparse.Namespace) -> int:
-    machine = load(args)
     targets = _targets(args.targets)
+    budgets = _budgets(args.budgets) if args.budgets else []
+    machine = load(args)
     grid = parse_grid(args.grid, machine)
     theta = angle_limit_from_args(args)
 
@@ -168,9 +187,10 @@ def run_pareto(args: argparse.Namespace) -> int:
     if args.robust:
         stations = [s.name for s in machine.stations]
     reference = args.reference or next(iter(machine.schemes))
+    poses = _poses(args)
+    _check_inputs(machine, args, poses)
     if stations is None:
         stations = [critical(reference).station]
-    poses = _poses(args)
     if poses is None:
         crit = critical(reference, stations)
         constraints = [(s, crit.per_station[s]["pose"]) for s in stations]
@@ -178,7 +198,7 @@ def run_pareto(args: argparse.Namespace) -> int:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
     problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius, angle_limit=theta)
     front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit,
-                         progress=_Progress("pareto"))
+                         progress=args.progress_line.search("pareto"))
     schemes = {}
     for name, grades in machine.schemes.items():
         if theta is None:
@@ -200,11 +220,7 @@ def run_pareto(args: argparse.Namespace) -> int:
                          + ", ".join(f"{c}={g}" for c, g in pt.result.grades.items()))
         else:
             lines.append(f"  p* {pt.target:.4f}: unreachable (best {pt.best_probability:.4f})")
-    if args.budgets:
-        try:
-            budgets = [float(b) for b in args.budgets.split(",")]
-        except ValueError:
-            raise AllocatorError(f"--budgets: found {args.budgets!r}; allowed: a comma-separated list of costs") from None
+    if budgets:
         data["budgets"] = []
         for b in budgets:
             try:

@@ -8,28 +8,44 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..errors import AllocatorError
-from allocator.report.io import to_json, write_json
+from ..errors import AllocatorError, did_you_mean
+from allocator.report.io import StagedFolder, to_json, write_json
 from ..model import Machine, load_model
+from .parser import parse_float, parse_int
 
 
 class UsageError(AllocatorError):
     """A command-line value that cannot be parsed."""
 
 
+POSE_LIMIT = 1e6
+"""Largest magnitude of a pose value (model units: mm or deg)."""
+
+
 def parse_pose(text: str) -> dict[str, float]:
-    """``"z=350,x=-150,c=198"`` → ``{"z": 350.0, "x": -150.0, "c": 198.0}`` (model units)."""
+    """``"z=350,x=-150,c=198"`` → ``{"z": 350.0, "x": -150.0, "c": 198.0}`` (model units).
+
+    Each name once, each value a finite number within ±1e6.
+    """
+    allowed = ("allowed: comma-separated NAME=VALUE pairs, each name once, finite values in model units, "
+               "e.g. z=350,x=-150,c=198")
     pose: dict[str, float] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
         name, sep, value = part.partition("=")
+        name = name.strip()
         try:
-            if not sep:
+            if not sep or not name:
                 raise ValueError
-            pose[name.strip()] = float(value)
-        except ValueError:
-            raise UsageError(
-                f"--pose: found {part!r}; allowed: comma-separated NAME=VALUE pairs in model units, e.g. z=350,x=-150,c=198"
-            ) from None
+            number = parse_float(value)
+        except (ValueError, OverflowError):
+            raise UsageError(f"--pose: found {part!r}; {allowed}") from None
+        if abs(number) > POSE_LIMIT:
+            raise UsageError(f"--pose: found {part!r}; {allowed}, within ±{POSE_LIMIT:g}")
+        if name in pose:
+            raise UsageError(f"--pose: found {name!r} twice ({text!r}); {allowed}")
+        pose[name] = number
+    if not pose:
+        raise UsageError(f"--pose: found {text!r}; {allowed}")
     return pose
 
 
@@ -41,12 +57,19 @@ def parse_grades(items: list[str] | None) -> dict[str, int]:
         try:
             if not sep or not name.strip():
                 raise ValueError
-            out[name.strip()] = int(value)
-        except ValueError:
+            if name.strip() in out:
+                raise ValueError
+            out[name.strip()] = parse_int(value)
+        except (ValueError, OverflowError):
             raise UsageError(
-                f"--grade: found {item!r}; allowed: COMPONENT=GRADE with an integer grade, e.g. --grade \"x guide rail=3\""
+                f"--grade: found {item!r}; allowed: COMPONENT=GRADE with an integer grade, each component once, "
+                "e.g. --grade \"x guide rail=3\""
             ) from None
     return out
+
+
+GRID_LIMIT = 10_000
+"""Most points per variable of a --grid (a tensor grid beyond this would not finish)."""
 
 
 def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | None:
@@ -61,11 +84,11 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
     text = text.strip()
     if "=" not in text:
         try:
-            n = int(text)
-        except ValueError:
+            n = parse_int(text)
+        except (ValueError, OverflowError):
             raise UsageError(f"--grid: found {text!r}; {allowed}") from None
-        if n < 2:
-            raise UsageError(f"--grid: found {n}; {allowed}")
+        if not 2 <= n <= GRID_LIMIT:
+            raise UsageError(f"--grid: found {n}; {allowed}, at most {GRID_LIMIT}")
         return n
     counts: dict[str, int] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
@@ -74,13 +97,13 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
         try:
             if not sep or name in counts:
                 raise ValueError
-            counts[name] = int(value)
-        except ValueError:
+            counts[name] = parse_int(value)
+        except (ValueError, OverflowError):
             raise UsageError(f"--grid: found {part!r}; {allowed}") from None
         if name not in names:
-            raise UsageError(f"--grid: unknown variable {name!r}; {allowed}")
-        if counts[name] < 2:
-            raise UsageError(f"--grid: {name} = {counts[name]}; {allowed}")
+            raise UsageError(f"--grid: found unknown variable {name!r}; {allowed}" + did_you_mean(name, names))
+        if not 2 <= counts[name] <= GRID_LIMIT:
+            raise UsageError(f"--grid: found {name} = {counts[name]}; {allowed}, at most {GRID_LIMIT}")
     missing = [n for n in names if n not in counts]
     if missing:
         raise UsageError(f"--grid: no count for {', '.join(missing)}; {allowed}")
@@ -102,13 +125,55 @@ def grades_from_args(machine: Machine, args: argparse.Namespace) -> str | dict[s
 
 
 def emit(args: argparse.Namespace, data: Mapping[str, Any], text: str, name: str) -> None:
-    """Print JSON (``--json``) or text, and write ``<out>/<name>.json`` when ``--out`` is set."""
+    """Print JSON (``--json``) or text, and write ``<out>/<name>.json`` when ``--out`` is set.
+
+    Under :func:`run_command` ``args.out`` is the staging folder: paths in the output name
+    the final folder, and the output is printed once the folder is in place.
+    """
+    body = to_json(data) if getattr(args, "json", False) else text.rstrip("\n") + "\n"
     if getattr(args, "out", None):
         write_json(Path(args.out) / f"{name}.json", data)
-    if getattr(args, "json", False):
-        sys.stdout.write(to_json(data))
+    final = getattr(args, "final_out", None)
+    if final is not None:
+        body = body.replace(str(args.out), str(final))
+        args.deferred.append(body)
     else:
-        sys.stdout.write(text.rstrip("\n") + "\n")
+        sys.stdout.write(body)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run ``args.func`` with an output folder that is written whole or not at all.
+
+    A command with ``--out`` writes into a staging folder (``args.out`` points there while
+    it runs); when it returns, the folder is moved into place and its output printed. When
+    it fails or is interrupted, the staging folder goes and the old ``--out`` stays as it
+    was. Commands that stage their own folder (``report``, ``reproduce``) set
+    ``stages_itself``. ``args.progress_line`` is the command's :class:`Progress`.
+    """
+    from .progress import Progress
+
+    args.progress_line = Progress.from_args(args)
+    out = getattr(args, "out", None)
+    if out is None or getattr(args, "stages_itself", False):
+        if out is not None:
+            check_out(out)
+        return int(args.func(args) or 0)
+    check_out(out)
+    args.final_out, args.deferred = out, []
+    with StagedFolder(out, last=f"{args.command}.json") as stage:
+        args.out = str(stage)
+        rc = int(args.func(args) or 0)
+    args.out = out
+    sys.stdout.write("".join(args.deferred))
+    return rc
+
+
+def check_out(out: str) -> None:
+    """``--out`` names a folder: not empty, not an existing file."""
+    if not str(out).strip():
+        raise UsageError("--out: found an empty path; allowed: an output folder to create or to update")
+    if Path(out).exists() and not Path(out).is_dir():
+        raise UsageError(f"--out: output folder {out!r} is an existing file; allowed: a folder to create or to update")
 
 
 def add_model(p: argparse.ArgumentParser) -> None:
@@ -156,14 +221,14 @@ def parse_angle(text: str, option: str = "--angle-limit") -> float:
         if raw.endswith(unit):
             number = raw[: -len(unit)].strip()
             try:
-                value = float(number) / ANGLE_UNITS[unit]
-            except ValueError:
+                value = parse_float(number) / ANGLE_UNITS[unit]
+            except (ValueError, OverflowError):
                 break
-            if value > 0 and value < float("inf"):
+            if 0 < value <= math.pi:
                 return value
             break
     raise UsageError(
-        f"{option}: found {text!r}; allowed: a positive angle with its unit, e.g. 20urad, 0.02mrad, 5arcsec, "
+        f"{option}: found {text!r}; allowed: a positive angle up to pi rad with its unit, e.g. 20urad, 0.02mrad, 5arcsec, "
         "0.001deg or 1e-5rad (units: " + ", ".join(ANGLE_UNITS) + ")"
     )
 

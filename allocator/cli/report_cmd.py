@@ -25,10 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--radius", type=float, default=DEFAULT_RADIUS, help=f"limit on e_v, mm (default {DEFAULT_RADIUS})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples", type=int, default=200_000, help="Monte Carlo samples per check (default 200000; 0 skips)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, stages_itself=True)
 
 
 def run(args: argparse.Namespace) -> int:
     study(args.model, args.out, target=args.target, radius=args.radius, seed=args.seed, mc_samples=args.samples,
-          log=lambda msg: print(msg, file=sys.stdout, flush=True))
+          log=lambda msg: print(msg, file=sys.stdout, flush=True), progress=args.progress_line)
     return 0

@@ -20,10 +20,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples", type=int, default=1_000_000, help="large Monte Carlo runs (default 10^6)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, stages_itself=True)
 
 
 def run(args: argparse.Namespace) -> int:
     reproduce(args.out, model=args.model, seed=args.seed, mc_samples=args.samples,
-              log=lambda msg: print(msg, file=sys.stdout, flush=True))
+              log=lambda msg: print(msg, file=sys.stdout, flush=True), progress=args.progress_line)
     return 0

@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 
 
-from ..errors import ModelError, StandardsError
+from ..errors import ModelError, StandardsError, did_you_mean
 from allocator.kinematics.transforms import ERROR_COMPONENTS, is_angular
 from .machine import (
     JOINT_TYPES,
@@ -55,7 +55,16 @@ def resolve_model_path(name_or_path: str | Path) -> Path:
     if stem in models and path.parent in (Path("."), Path("models")):
         return models[stem]
     known = ", ".join(sorted(models))
-    raise ModelError(str(name_or_path), "(file)", "no such file", f"an existing path or a built-in model: {known}")
+    raise ModelError(str(name_or_path), "(file)", "no such file",
+                     f"an existing path or a built-in model: {known}" + did_you_mean(stem, models))
+
+
+def display_source(source: str | Path) -> str:
+    """How messages name a model: a built-in model by its name, any other file by its path."""
+    for name, path in builtin_models().items():
+        if str(path) == str(source):
+            return name
+    return str(source)
 
 
 def load_model(path: str | Path) -> Machine:
@@ -78,14 +87,29 @@ def load_model(path: str | Path) -> Machine:
     """
     file = resolve_model_path(path)
     try:
-        text = file.read_text(encoding="utf-8")
+        raw = file.read_bytes()
     except OSError as exc:
         raise ModelError(str(file), "(file)", exc.strerror or str(exc), "a readable TOML file") from None
+    text = decode_model_text(raw, str(file))
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(str(file), "(syntax)", str(exc), "valid TOML") from None
+    except RecursionError:
+        raise ModelError(str(file), "(syntax)", "arrays or tables nested too deeply", "valid TOML") from None
     return machine_from_dict(data, source=str(file))
+
+
+def decode_model_text(raw: bytes, file: str) -> str:
+    """The bytes of a model file as text: UTF-8 (a BOM is allowed), or one line saying where not."""
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise ModelError(
+            file, "(encoding)", f"byte 0x{raw[exc.start]:02x} at line {line}, offset {exc.start} ({exc.reason})",
+            "a UTF-8 text file",
+        ) from None
 
 
 def machine_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Machine:
@@ -136,10 +160,14 @@ def _variables(section: Reader) -> dict[str, Variable]:
 
 
 def _unit(vec: tuple[float, ...], reader: Reader, name: str) -> tuple[float, float, float]:
-    norm = math.sqrt(sum(c * c for c in vec))
-    if norm < 1e-12:
+    # Scale by the largest component first: squaring 1e200 overflows and squaring 1e-200
+    # underflows, and either would turn a valid direction into (0, 0, 0).
+    big = max(abs(c) for c in vec)
+    if big == 0.0:
         raise reader.fail(name, list(vec), "a non-zero direction vector")
-    return tuple(c / norm for c in vec)  # type: ignore[return-value]
+    scaled = [c / big for c in vec]
+    norm = math.sqrt(sum(c * c for c in scaled))
+    return tuple(c / norm for c in scaled)  # type: ignore[return-value]
 
 
 def _bodies(section: Reader, base: str, variables: Mapping[str, Variable]) -> dict[str, Joint]:
@@ -269,8 +297,9 @@ def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]
             if angular or g.has("span"):
                 if not g.has("span"):
                     raise g.fail("span", "nothing (missing key)", f"a length in mm over which the tolerance tilts the angular parameters ({angular[0]})")
-                span = g.number("span", positive=True, what="a length in mm")
-            module = g.number("module", None, positive=True, what="a gear module in mm")
+                # Angular bands are t / span: below a micrometre they leave double precision.
+                span = g.number("span", positive=True, low=1e-3, high=1e6, what="a length in mm")
+            module = g.number("module", None, positive=True, low=1e-3, high=1e4, what="a gear module in mm")
             if table.startswith("iso1328") and module is None:
                 raise g.fail("module", "nothing (missing key)", "a gear module in mm for ISO 1328 tables")
             lo, hi = standards.grade_range(table)
@@ -289,9 +318,10 @@ def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]
             rules.append(Governs(tuple(matched), table, size, span, module, g.string("reason", "")))
         cost = None
         if c.has("cost"):
-            from ..allocation.costs import cost_model_from_dict
+            from ..allocation.costs import check_cost_covers, cost_model_from_dict
 
             cost = cost_model_from_dict(c.table("cost").data, where=f"{section.file}: {c.where('cost')}")
+            check_cost_covers(cost, (grades_raw[0], grades_raw[1]), rules, where=f"{section.file}: {c.where('cost')}")
         out[cname] = Component(cname, (grades_raw[0], grades_raw[1]), tuple(rules), cost,
                                c.string("description", ""))
     ungoverned = sorted(on_chains - set(owner))
@@ -327,7 +357,7 @@ def _schemes(section: Reader, components: Mapping[str, Component]) -> dict[str, 
 def _budget(section: Reader, machine: Machine, schemes: Mapping[str, Any]) -> Budget:
     section.only(("scheme", "fraction", "signs"))
     scheme = section.string("scheme", choices=list(schemes))
-    fraction = section.number("fraction", positive=True, what="a fraction of the half band")
+    fraction = section.number("fraction", positive=True, high=1e3, what="a fraction of the half band")
     signs: dict[str, int] = {}
     if section.has("signs"):
         s = section.table("signs")

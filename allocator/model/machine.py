@@ -7,6 +7,8 @@ the loader converts once).
 
 from __future__ import annotations
 
+import math
+
 import fnmatch
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -241,7 +243,8 @@ class Machine:
         An int is an index. A string is a name first, then (if it is a digit string) an
         index: a station named ``"2"`` is found by that name even when it is not the second.
         """
-        from ..errors import AllocatorError
+        from ..errors import AllocatorError, did_you_mean
+        from .loader import display_source
 
         if isinstance(station, Station):
             return station
@@ -258,8 +261,8 @@ class Machine:
             return self.stations[index - 1]
         names = ", ".join(s.name for s in self.stations)
         raise AllocatorError(
-            f"{self.source}: station: found {station!r}; allowed: a station name ({names}) "
-            f"or a 1-based index 1..{len(self.stations)}"
+            f"{display_source(self.source)}: station: found {station!r}; allowed: a station name ({names}) "
+            f"or a 1-based index 1..{len(self.stations)}" + did_you_mean(station, [s.name for s in self.stations])
         )
 
     # -- poses ------------------------------------------------------------------------
@@ -274,18 +277,28 @@ class Machine:
         Missing variables are an error; values outside the range are allowed (a user may
         probe an overtravel) but unknown names are not.
         """
-        from ..errors import AllocatorError
+        from ..errors import AllocatorError, did_you_mean
 
         unknown = set(pose) - set(self.variables)
         if unknown:
+            first = sorted(unknown)[0]
             raise AllocatorError(
-                f"pose: unknown variable(s) {sorted(unknown)}; allowed: {list(self.variables)}"
+                f"pose: found unknown variable(s) {sorted(unknown)}; allowed: {list(self.variables)}"
+                + did_you_mean(first, self.variables)
             )
         missing = [v for v in self.variables if v not in pose]
         if missing:
             raise AllocatorError(
                 f"pose: missing variable(s) {missing}; a pose gives every one of {list(self.variables)}"
             )
+        for v in self.variables:
+            value = pose[v]
+            try:
+                ok = not isinstance(value, bool) and math.isfinite(float(value))
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise AllocatorError(f"pose: {v}: found {value!r}; allowed: a finite number in model units")
         return np.array([float(self.variables[v].to_internal(float(pose[v]))) for v in self.variables])
 
     def pose_mapping(self, vector: np.ndarray) -> dict[str, float]:

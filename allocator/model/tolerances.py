@@ -13,7 +13,7 @@ from typing import Mapping
 import numpy as np
 
 from allocator.model import standards
-from allocator.errors import AllocatorError
+from allocator.errors import AllocatorError, did_you_mean
 from allocator.model.machine import Component, Governs, Machine
 from allocator.kinematics.transforms import is_angular
 
@@ -43,8 +43,11 @@ def resolve_grades(machine: Machine, grades: str | Mapping[str, int], overrides:
     """A scheme name or a grade mapping (plus overrides) → a full, checked assignment."""
     if isinstance(grades, str):
         if grades not in machine.schemes:
+            from allocator.model.loader import display_source
+
             raise AllocatorError(
-                f"{machine.source}: unknown scheme {grades!r}; schemes are: {', '.join(machine.schemes)}"
+                f"{display_source(machine.source)}: scheme: found {grades!r}; allowed: {', '.join(machine.schemes)}"
+                + did_you_mean(grades, machine.schemes)
             )
         full = dict(machine.schemes[grades])
     else:
@@ -57,14 +60,15 @@ def resolve_grades(machine: Machine, grades: str | Mapping[str, int], overrides:
     for name, g in full.items():
         if name not in machine.components:
             raise AllocatorError(
-                f"grades: unknown component {name!r}; components are: {', '.join(machine.components)}"
+                f"grades: found unknown component {name!r}; allowed: components {', '.join(machine.components)}"
+                + did_you_mean(name, machine.components)
             )
         comp = machine.components[name]
         if isinstance(g, bool) or not isinstance(g, (int, np.integer)):
-            raise AllocatorError(f"grades: {name!r} = {g!r}; allowed: an integer grade {comp.grades[0]}..{comp.grades[1]}")
+            raise AllocatorError(f"grades: {name!r}: found {g!r}; allowed: an integer grade {comp.grades[0]}..{comp.grades[1]}")
         if not comp.grades[0] <= g <= comp.grades[1]:
             raise AllocatorError(
-                f"grades: {name!r} = {g}; allowed: {comp.grades[0]}..{comp.grades[1]}"
+                f"grades: {name!r}: found {g}; allowed: {comp.grades[0]}..{comp.grades[1]}"
             )
     return {k: int(full[k]) for k in machine.components}
 

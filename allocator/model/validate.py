@@ -13,6 +13,11 @@ from ..errors import ModelError
 
 _MISSING = object()
 
+# Largest magnitude accepted for a number in a model file, by unit. A machine tool is
+# metres, not kilometres: beyond these a value is a typo, and squares or products of it
+# (axis norms, Jacobians, variances) would overflow double precision downstream.
+LIMITS = {"mm": 1e6, "deg": 1e5, "": 1e12}
+
 
 class Reader:
     """Read values out of a dictionary, raising :class:`ModelError` with full context."""
@@ -102,12 +107,15 @@ class Reader:
         value = self.raw(name, default)
         if value is default and default is not _MISSING:
             return value
+        limit = LIMITS.get(unit, LIMITS[""])
         if (
             not isinstance(value, list)
             or len(value) != length
-            or not all(_is_number(v) and math.isfinite(v) for v in value)
+            or not all(is_finite_number(v) and abs(v) <= limit for v in value)
         ):
-            raise self.fail(name, value, f"a list of {length} finite numbers{' in ' + unit if unit else ''}")
+            raise self.fail(
+                name, value, f"a list of {length} finite numbers{' in ' + unit if unit else ''}, each within ±{limit:g}"
+            )
         return tuple(float(v) for v in value)
 
     def strings(self, name: str, default: Any = _MISSING) -> tuple[str, ...]:
@@ -123,6 +131,15 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def is_finite_number(value: Any) -> bool:
+    """An int or float that converts to a finite float (a 400-digit TOML integer does not)."""
+    if not _is_number(value):
+        return False
+    if isinstance(value, int):
+        return abs(value) <= 1e300  # compared as ints: float(value) could overflow
+    return math.isfinite(value)
+
+
 def check_number(
     reader: Reader,
     name: str,
@@ -134,8 +151,10 @@ def check_number(
     what: str = "a number",
 ) -> float:
     """Validate one number found at ``reader.where(name)``."""
-    if not _is_number(value) or not math.isfinite(value):
+    if not is_finite_number(value):
         raise reader.fail(name, value, f"{what} (finite)")
+    if high is None and abs(value) > LIMITS[""]:
+        raise reader.fail(name, value, f"{what} within ±{LIMITS['']:g}")
     if positive and value <= 0:
         raise reader.fail(name, value, f"{what} > 0")
     if low is not None and value < low:

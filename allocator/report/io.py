@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import shutil
+import signal
 import stat
 import tempfile
+import threading
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
+
+from allocator.errors import AllocatorError
 
 
 def _jsonable(value: Any) -> Any:
@@ -77,13 +83,50 @@ def save_figure(fig: Any, path: str | Path, **kwargs: Any) -> Path:
     return atomic_write(path, lambda tmp: fig.savefig(tmp, format=fmt, **kwargs))
 
 
-class StagedFolder:
-    """Build a set of output files in a hidden folder beside ``out``; move them in on success.
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back while the block runs; they arrive when it ends.
 
-    ``with StagedFolder(out) as stage:`` gives the staging path to write into. When the block
-    ends normally every file is moved into ``out`` (each by an atomic rename, the report
-    file last, so a reader never finds a new report beside old figures); when it raises,
-    the staging folder is removed and ``out`` is left exactly as it was.
+    Used around the few renames that move a finished folder into place, so an interrupt
+    lands before them (nothing changed) or after them (all changed), never between.
+    """
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+class OutputFolderError(AllocatorError):
+    """The output folder cannot be written: one line naming it."""
+
+
+def _existing_ancestor(path: Path) -> Path:
+    for p in (path, *path.parents):
+        if p.exists():
+            return p
+    return Path(".")
+
+
+class StagedFolder:
+    """Build a set of output files in a hidden sibling of ``out``; move them in on success.
+
+    ``with StagedFolder(out) as stage:`` gives the staging folder to write into. It lies
+    beside ``out`` (on the same file system, so moves are renames). When the block ends
+    normally a new ``out`` is the staging folder renamed, in one step; an existing ``out``
+    receives every new file by an atomic rename, ``last`` (the report) last, with
+    interrupts held back until the moves are done; files of ``out`` the run did not write
+    are left alone. When the block raises (an error, Ctrl-C, SIGTERM) the staging folder
+    is removed and ``out`` is exactly as it was.
+
+    Raises
+    ------
+    OutputFolderError
+        When ``out`` is an existing file, or the folder cannot be created or written.
     """
 
     def __init__(self, out: str | Path, *, last: str = "report.md") -> None:
@@ -91,25 +134,51 @@ class StagedFolder:
         self.last = last
         self.path: Path | None = None
 
+    def _fail(self, what: str) -> OutputFolderError:
+        return OutputFolderError(f"output folder {str(self.out)!r}: {what}")
+
     def __enter__(self) -> Path:
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix=".staging-", dir=self.out))
+        if not str(self.out).strip():
+            raise self._fail("found an empty path; allowed: a folder to create or to update")
+        if self.out.exists() and not self.out.is_dir():
+            raise self._fail("found an existing file; allowed: a folder to create or to update")
+        home = self.out if self.out.is_dir() else _existing_ancestor(self.out.parent)
+        if not home.is_dir():
+            raise self._fail(f"found {str(home)!r} in its path, which is not a folder; allowed: a folder to create or to update")
+        # Beside out (or in its nearest existing ancestor): renames stay on one file system.
+        where = self.out.parent if self.out.parent.is_dir() else home
+        try:
+            self.path = Path(tempfile.mkdtemp(prefix=f".{self.out.name or 'out'}.staging-", dir=where))
+        except OSError as exc:
+            raise self._fail(f"cannot be written in {str(where)!r} ({exc.strerror or exc})") from None
         return self.path
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        import shutil
-
         assert self.path is not None  # set by __enter__
         try:
             if exc_type is None:
-                files = sorted(p for p in self.path.rglob("*") if p.is_file())
-                files.sort(key=lambda p: p.name == self.last)
-                mask = os.umask(0)
-                os.umask(mask)
-                for src in files:
-                    dst = self.out / src.relative_to(self.path)
-                    dst.parent.mkdir(parents=True, exist_ok=True)
-                    os.chmod(src, 0o666 & ~mask)
-                    os.replace(src, dst)
+                with signals_deferred():
+                    self._commit()
+        except OSError as exc:
+            raise self._fail(f"cannot be written ({exc.strerror or exc})") from None
         finally:
             shutil.rmtree(self.path, ignore_errors=True)
+
+    def _commit(self) -> None:
+        assert self.path is not None
+        mask = os.umask(0)
+        os.umask(mask)
+        files = sorted(p for p in self.path.rglob("*") if p.is_file())
+        for src in files:
+            os.chmod(src, 0o666 & ~mask)  # mkstemp files are 0600: give them the umask's mode
+        for d in [self.path, *(p for p in self.path.rglob("*") if p.is_dir())]:
+            os.chmod(d, 0o777 & ~mask)
+        if not self.out.exists():
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(self.path, self.out)
+            return
+        files.sort(key=lambda p: p.name == self.last)
+        for src in files:
+            dst = self.out / src.relative_to(self.path)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)

@@ -16,9 +16,10 @@ from allocator.synthesis import montecarlo
 from allocator import synthesis
 from ..allocation import pareto_front
 from allocator.report.figures_allocation import pareto_figure
-from allocator.report.io import write_json, write_text
+from allocator.report.io import StagedFolder, write_json, write_text
 from ..errors import AllocatorError
 from ..model import load_model
+from ..model.loader import display_source
 from ..model.machine import Machine
 from . import paper
 from .sections import orientation_analysis, sensitivity_analysis, workspace_analysis
@@ -133,28 +134,52 @@ def reproduce(
     seed: int = 0,
     mc_samples: int = 1_000_000,
     log=print,
+    progress: Any = None,
 ) -> dict[str, Any]:
-    """Run the paper end to end and write ``report.md``, ``results.json`` and figures into ``out``."""
+    """Run the paper end to end and write ``report.md``, ``results.json`` and figures into ``out``.
+
+    The folder is built in a staging folder beside ``out`` and moved into place when
+    complete (:class:`~allocator.report.io.StagedFolder`): a failed or interrupted run
+    leaves an earlier ``out`` as it was. ``progress`` (optional, e.g.
+    ``allocator.cli.progress.Progress``) is called with a line before each long step; its
+    ``search(what)`` gives the exact searches' callback.
+    """
     t0 = time.perf_counter()
-    out = Path(out)
-    fig_dir = out / "figures"
+    if mc_samples < 1:
+        raise AllocatorError(f"samples: found {mc_samples}; allowed: at least 1 (Table 1 compares with large "
+                             "Monte Carlo runs)")
     machine = load_model(model)
     missing = [s for s in ("primary", "way1", "way2") if s not in machine.schemes]
     if missing:
         raise AllocatorError(
-            f"{machine.source}: schemes: found {sorted(machine.schemes)}; allowed: a model with the paper's schemes "
+            f"{display_source(machine.source)}: schemes: found {sorted(machine.schemes)}; allowed: a model with the paper's schemes "
             f"primary, way1 and way2 (reproduce compares with the paper); for the study of any model use "
             f"`allocator report MODEL`"
         )
+    say = progress if progress is not None else (lambda message: None)
+    search = getattr(progress, "search", lambda what: None)
+    with StagedFolder(out) as stage:
+        results = _run(machine, stage, radius=radius, target=target, seed=seed, mc_samples=mc_samples, log=log,
+                       say=say, search=search, t0=t0)
+    log(f"wrote {Path(out) / 'report.md'} and {Path(out) / 'results.json'} ({results['elapsed_s']:.1f} s)")
+    return results
+
+
+def _run(machine: Machine, out: Path, *, radius: float, target: float, seed: int, mc_samples: int, log, say,
+         search, t0: float) -> dict[str, Any]:
+    """The steps of :func:`reproduce`, writing into the staging folder ``out``."""
+    fig_dir = out / "figures"
     results: dict[str, Any] = {"model": machine.source, "radius": radius, "target": target, "seed": seed}
 
     log("workspace analysis (paper §3.1) ...")
+    say("workspace analysis")
     ws = workspace_analysis(machine, fig_dir)
     mp = ws.data["max_pose"]
     log("  " + ws.text.replace("\n", "\n  "))
     orient = orientation_analysis(machine, fig_dir, station=mp["station"], fixed=mp["pose"])
     log("  " + orient.text.replace("\n", "\n  "))
     log("sensitivity (paper §3.2) ...")
+    say("sensitivity")
     sens = sensitivity_analysis(machine, mp["station"], mp["pose"], "primary", fig_dir)
     log("  " + sens.text.replace("\n", "\n  "))
     results["workspace"], results["sensitivity"] = ws.data, sens.data
@@ -162,6 +187,7 @@ def reproduce(
     results["sensitivity_text"] = sens.text
 
     log("accuracy synthesis (paper §4) ...")
+    say(f"critical pose, then Table 1: the paper's procedure and {mc_samples:,d}-sample Monte Carlo per scheme")
     crit = synthesis.critical_pose(machine, "primary", radius=radius)
     results["critical_pose"] = crit.to_dict()
     rows = table1(machine, pose_station=crit.station, pose=crit.pose, radius=radius, seed=seed, mc_samples=mc_samples)
@@ -177,13 +203,19 @@ def reproduce(
             f"MC {r['monte_carlo']['p']:.4f}   paper {r['paper'] if r['paper'] is not None else '—'}")
 
     log("least-cost allocation ...")
-    best = design.allocate(machine, target=target, radius=radius, mc_samples=mc_samples, seed=seed)
-    robust = design.allocate(machine, target=target, radius=radius, robust=True, mc_samples=mc_samples, seed=seed + 1)
+    say("least-cost allocation at the paper's setting")
+    best = design.allocate(machine, target=target, radius=radius, mc_samples=mc_samples, seed=seed,
+                           progress=search("allocation"))
+    say("robust allocation, every station")
+    robust = design.allocate(machine, target=target, radius=radius, robust=True, mc_samples=mc_samples, seed=seed + 1,
+                             progress=search("robust allocation"))
+    say("whole-machine yield (Monte Carlo)")
     yield_mc = montecarlo.machine_yield(machine, robust.grades, pose=robust.critical.pose, radius=radius,
                                         samples=200_000, seed=seed)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     targets = list(np.round(np.linspace(0.55, 0.85, 13), 4))
-    front = pareto_front(problem, targets)
+    say(f"Pareto front, {len(targets)} targets")
+    front = pareto_front(problem, targets, progress=search("pareto"))
     scheme_points = {n: {"cost": r["cost"], "probability": synthesis.probability(
         machine, n, station=best.critical.station, pose=best.critical.pose, radius=radius)} for n, r in rows.items()}
     figs["pareto"] = str(pareto_figure(front, scheme_points, fig_dir / "pareto.png", radius=radius))
@@ -200,7 +232,6 @@ def reproduce(
     results["elapsed_s"] = time.perf_counter() - t0
     write_json(out / "results.json", results)
     write_text(out / "report.md", render(machine, results, rows, findings, best, robust, yield_mc))
-    log(f"wrote {out / 'report.md'} and {out / 'results.json'} ({results['elapsed_s']:.1f} s)")
     return results
 
 

@@ -60,18 +60,23 @@ def scheme_synthesis(machine: Machine, *, radius: float, seed: int, mc_samples: 
 
 
 def _allocation(machine: Machine, fig_dir: Path, *, target: float, radius: float, seed: int,
-                mc_samples: int) -> tuple[dict[str, Any], dict[str, str]]:
+                mc_samples: int, progress: Any = None) -> tuple[dict[str, Any], dict[str, str]]:
+    search = getattr(progress, "search", lambda what: None)
     missing = design.missing_cost_models(machine)
     if missing:
         return {"skipped": f"components {', '.join(missing)} have no cost model: add cost = {{ model = ... }} "
                            "to each component's table to get the least-cost allocation"}, {}
     try:
-        best = design.allocate(machine, target=target, radius=radius, mc_samples=mc_samples, seed=seed)
+        best = design.allocate(machine, target=target, radius=radius, mc_samples=mc_samples, seed=seed,
+                               progress=search("allocation"))
     except InfeasibleError as exc:
         return {"skipped": f"the target is unreachable: {exc}"}, {}
     best.comparisons = design.compare_schemes(machine, best, radius)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
-    front = pareto_front(problem, pareto_targets(target))
+    targets = pareto_targets(target)
+    if progress is not None:
+        progress(f"Pareto front, {len(targets)} targets")
+    front = pareto_front(problem, targets, progress=search("pareto"))
     schemes = {n: {"cost": c["cost"], "probability": c["probability"]} for n, c in best.comparisons.items()}
     figs = {"pareto": str(pareto_figure(front, schemes, fig_dir / "pareto.png", radius=radius))}
     return {"design": best.to_dict(), "pareto": [p.to_dict() for p in front]}, figs
@@ -86,6 +91,7 @@ def study(
     seed: int = 0,
     mc_samples: int = 200_000,
     log: Callable[[str], Any] = print,
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Run the whole study of ``model`` and write ``report.md``, ``results.json`` and figures into ``out``.
 
@@ -99,6 +105,9 @@ def study(
         Probability target and limit on e_v (mm) of the synthesis and the allocation.
     seed, mc_samples
         Monte Carlo seed and sample count (0 skips Monte Carlo).
+    progress
+        Optional progress sink (``allocator.cli.progress.Progress``): called with a line
+        before each long step; its ``search(what)`` gives the exact searches' callback.
 
     Returns
     -------
@@ -113,9 +122,11 @@ def study(
     machine = load_model(model)
     results: dict[str, Any] = {"model": machine.source, "name": machine.name, "radius": radius,
                                "target": target, "seed": seed, "mc_samples": mc_samples}
+    say = progress if progress is not None else (lambda message: None)
     with StagedFolder(out) as stage:
         fig_dir = stage / "figures"
         log("workspace analysis ...")
+        say("workspace analysis")
         ws = workspace_analysis(machine, fig_dir)
         log("  " + ws.text.replace("\n", "\n  "))
         mp = ws.data["max_pose"]
@@ -123,15 +134,18 @@ def study(
         orient = orientation_analysis(machine, fig_dir, station=mp["station"], fixed=mp["pose"])
         log("  " + orient.text.replace("\n", "\n  "))
         log("sensitivity ...")
+        say("sensitivity")
         sens = sensitivity_analysis(machine, mp["station"], mp["pose"], machine.budget.scheme, fig_dir)
         log("  " + sens.text.replace("\n", "\n  "))
         log("synthesis of every scheme ...")
+        say(f"critical pose and Monte Carlo of {len(machine.schemes)} scheme(s)")
         schemes = scheme_synthesis(machine, radius=radius, seed=seed, mc_samples=mc_samples)
         for name, row in schemes.items():
             log(f"  {name:16s} exact P {row['exact']:.4f} at station {row['critical']['station']}")
         log("least-cost allocation ...")
+        say("least-cost allocation")
         allocation, alloc_figs = _allocation(machine, fig_dir, target=target, radius=radius, seed=seed,
-                                             mc_samples=mc_samples)
+                                             mc_samples=mc_samples, progress=progress)
         log("  " + (allocation.get("skipped") or
                     f"optimum {_grades(allocation['design']['grades'])} cost {allocation['design']['cost']:.1f}"))
         figs = {**ws.figures, **orient.figures, **sens.figures, **alloc_figs}
