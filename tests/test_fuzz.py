@@ -347,7 +347,8 @@ def argv_case(tmp: Path, model: str, r: "Draws") -> tuple[str, str | None, str]:
     pose = POSES[model] or "x=0,y=0,z=0,a=0,c=0"
     argv = [a.format(m=model, pose=pose, out=str(tmp / "out")) for a in base]
     argv, must_fail = mutate_argv(argv, r)
-    with heavy_work_stubbed():
+    # Relative --out values land in the scratch folder, not in the caller's.
+    with heavy_work_stubbed(), contextlib.chdir(tmp):
         rc, err = run_cli(argv)
     bad = verdict(rc, err)
     if bad is None and must_fail and rc == 0:
