@@ -31,7 +31,7 @@ from .machine import (
     Station,
     Variable,
 )
-from .validate import Reader
+from .validate import DIRECTION_LIMIT, Reader
 
 NAME_RULE = re.compile(r"[A-Za-z0-9_]+")
 """Body names: they become parts of parameter names '<parent>-<child>.<slot>.<c>' and patterns."""
@@ -189,7 +189,7 @@ def _bodies(section: Reader, base: str, variables: Mapping[str, Variable]) -> di
                 if b.has(k):
                     raise b.fail(k, b.raw(k), "nothing: a fixed joint has no axis or variable")
         else:
-            axis = _unit(b.vector("axis", 3), b, "axis")
+            axis = _unit(b.vector("axis", 3, limit=DIRECTION_LIMIT), b, "axis")
             variable = b.string("variable", choices=list(variables))
             need = "length" if jtype == "prismatic" else "angle"
             if variables[variable].kind != need:
@@ -248,7 +248,7 @@ def _stations(top: Reader, machine: Machine) -> tuple[Station, ...]:
             raise s.fail("tool", tool, "a body other than the part")
         if any(o.name == name for o in out):
             raise s.fail("name", name, "a name not used by another station")
-        tool_axis = _unit(s.vector("tool_axis", 3), s, "tool_axis") if s.has("tool_axis") else (0.0, 0.0, 1.0)
+        tool_axis = _unit(s.vector("tool_axis", 3, limit=DIRECTION_LIMIT), s, "tool_axis") if s.has("tool_axis") else (0.0, 0.0, 1.0)
         out.append(Station(name, part, tool, s.vector("tool_point", 3, (0.0, 0.0, 0.0), unit="mm"),
                            s.string("description", ""), tool_axis))
     if not out:

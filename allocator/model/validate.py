@@ -17,6 +17,8 @@ _MISSING = object()
 # metres, not kilometres: beyond these a value is a typo, and squares or products of it
 # (axis norms, Jacobians, variances) would overflow double precision downstream.
 LIMITS = {"mm": 1e6, "deg": 1e5, "": 1e12}
+DIRECTION_LIMIT = 1e300
+"""Direction vectors are normalised by their largest component: any finite size will do."""
 
 
 class Reader:
@@ -103,11 +105,12 @@ class Reader:
             raise self.fail(name, value, "an integer")
         return value
 
-    def vector(self, name: str, length: int, default: Any = _MISSING, *, unit: str = "") -> tuple[float, ...]:
+    def vector(self, name: str, length: int, default: Any = _MISSING, *, unit: str = "",
+               limit: float | None = None) -> tuple[float, ...]:
         value = self.raw(name, default)
         if value is default and default is not _MISSING:
             return value
-        limit = LIMITS.get(unit, LIMITS[""])
+        limit = LIMITS.get(unit, LIMITS[""]) if limit is None else limit
         if (
             not isinstance(value, list)
             or len(value) != length

@@ -88,17 +88,24 @@ def signals_deferred() -> Iterator[None]:
     """Hold SIGINT and SIGTERM back while the block runs; they arrive when it ends.
 
     Used around the few renames that move a finished folder into place, so an interrupt
-    lands before them (nothing changed) or after them (all changed), never between.
+    lands before them (nothing changed) or after them (all changed), never between. The
+    Python-level handlers are swapped for a recorder (a thread mask would not do: the
+    kernel hands a process signal to any thread that does not block it), and a recorded
+    signal is raised again, to the restored handler, when the block ends.
     """
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    pending: list[int] = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in held}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, handler in old.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        if pending:
+            signal.raise_signal(pending[0])
 
 
 class OutputFolderError(AllocatorError):

@@ -1,0 +1,383 @@
+"""Bad input at the front door: model files, command lines, output folders, interrupts, progress.
+
+Every refusal is one ``allocator: error:`` line with exit code 2 naming what was found and
+what is allowed; accepted extremes are checked against closed forms (a normalised axis,
+integers spelled three ways); output folders are checked file by file before and after a
+failed or interrupted run; progress is checked line by line on a fake search.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from allocator.cli import build_parser, main
+from allocator.errors import ModelError
+from allocator.model import builtin_models, load_model, machine_from_dict
+from allocator.report.io import StagedFolder, signals_deferred
+
+ROOT = Path(__file__).resolve().parents[1]
+POSE = "z=350,x=-150,c=198"
+
+ONE_AXIS = """
+[machine]
+name = "one-axis slide"
+base = "bed"
+
+[variables.x]
+kind = "length"
+range = [0.0, 300.0]
+
+[bodies.slide]
+parent = "bed"
+joint = "prismatic"
+axis = [1, 0, 0]
+variable = "x"
+translation = [0.0, 0.0, 100.0]
+errors = { mot = ["ex", "ey", "ez", "ax", "ay", "az"] }
+
+[[stations]]
+name = "tip"
+part = "bed"
+tool = "slide"
+tool_point = [0.0, 0.0, 50.0]
+
+[components.slide]
+grades = [3, 6]
+cost = { model = "table", costs = { "3" = 40.0, "4" = 25.0, "5" = 15.0, "6" = 10.0 } }
+[[components.slide.governs]]
+parameters = ["bed-slide.mot.e*"]
+table = "gbt1184_B1"
+size = 300.0
+[[components.slide.governs]]
+parameters = ["bed-slide.mot.a*"]
+table = "gbt1184_B3"
+size = 300.0
+span = 200.0
+
+[schemes.plain]
+slide = 5
+
+[budget]
+scheme = "plain"
+fraction = 1.0
+"""
+
+MODELS = ("shoe_last", "vmc_3axis", "five_axis", "one_axis")
+
+
+def model_text(name: str) -> str:
+    return ONE_AXIS if name == "one_axis" else builtin_models()[name].read_text(encoding="utf-8")
+
+
+def write(tmp_path: Path, text: str | bytes, name: str = "m.toml") -> Path:
+    path = tmp_path / name
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    else:
+        path.write_text(text, encoding="utf-8")
+    return path
+
+
+def one_line(capsys: pytest.CaptureFixture, argv: list[str]) -> str:
+    """Run the CLI in-process; assert exit 2 and exactly one error line; return it."""
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2, (argv, rc, err)
+    assert len(lines) == 1 and lines[0].startswith("allocator: error:"), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def first_axis_line(text: str) -> str:
+    return next(ln for ln in text.splitlines() if ln.startswith("axis = "))
+
+
+# -- model files: bytes, numbers, cost tables ------------------------------------------------
+
+@pytest.mark.parametrize("model", MODELS)
+def test_invalid_utf8_is_one_line_naming_file_line_and_byte(tmp_path: Path, model: str) -> None:
+    raw = model_text(model).encode("utf-8")
+    at = raw.index(b"[variables")
+    path = write(tmp_path, raw[:at] + b"\xff" + raw[at:])
+    with pytest.raises(ModelError) as exc:
+        load_model(path)
+    msg = str(exc.value)
+    assert str(path) in msg and "(encoding)" in msg and "0xff" in msg and "UTF-8" in msg
+    line = raw[:at].count(b"\n") + 1
+    assert f"line {line}" in msg
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_huge_axis_is_normalised_without_overflow(tmp_path: Path, model: str) -> None:
+    text = model_text(model)
+    line = first_axis_line(text)
+    for big, expect in (("1e200", 1 / math.sqrt(2)), ("1e-200", 1 / math.sqrt(2))):
+        path = write(tmp_path, text.replace(line, f"axis = [{big}, 0, {big}]", 1))
+        machine = load_model(path)
+        joint = next(j for j in machine.joints.values() if j.axis is not None)
+        assert joint.axis[0] == pytest.approx(expect, rel=1e-15)
+        assert joint.axis[2] == pytest.approx(expect, rel=1e-15) and joint.axis[1] == 0.0
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("old,new,key", [
+    ("span = ", "span = 1e-320 #", "span"),
+    ("translation = ", "translation = [1e308, 0, 0] #", "translation"),
+    ("translation = ", "translation = [99999999999999999999999999999999, 0, 0] #", "translation"),
+    ("size = ", "size = 99999999999999999999999999999999999 #", "size"),
+    ("fraction = ", "fraction = 1e200 #", "fraction"),
+])
+def test_numbers_out_of_range_are_one_line_naming_the_key(tmp_path: Path, model: str, old: str, new: str,
+                                                          key: str) -> None:
+    text = model_text(model)
+    if old not in text:
+        pytest.skip(f"{model} has no {old.strip()}")
+    path = write(tmp_path, text.replace(old, new, 1))
+    with pytest.raises(ModelError) as exc:
+        load_model(path)
+    assert exc.value.key.endswith(key) and str(path) in str(exc.value)
+
+
+COST_TABLE = 'cost = {{ model = "table", costs = {{ {} }} }}'
+
+
+COST_LINE = re.compile(r'cost = \{ model = "table", costs = \{[^}]*\} \}|cost = \{[^{}\n]*\}')
+
+
+def with_cost_table(text: str, keys: list[str]) -> str:
+    """The first component's cost model replaced by a table with these keys."""
+    table = ", ".join(f"{k} = {10.0 + i}" for i, k in enumerate(keys))
+    return COST_LINE.sub(lambda m: COST_TABLE.format(table), text, count=1)
+
+
+def first_component_grades(text: str) -> tuple[int, int]:
+    import tomllib
+
+    comp = next(iter(tomllib.loads(text)["components"].values()))
+    return tuple(comp["grades"])  # type: ignore[return-value]
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_cost_table_keys_are_exact_integers_covering_the_range(tmp_path: Path, model: str) -> None:
+    text = model_text(model)
+    lo, hi = first_component_grades(text)
+    grades = [f'"{g}"' for g in range(lo, hi + 1)]
+    assert load_model(write(tmp_path, with_cost_table(text, grades)))  # the complete table loads
+    for bad in ('"--5"', '"²"', f'" {lo} "', f'"0{lo}"', '"1.0"'):
+        path = write(tmp_path, with_cost_table(text, [bad] + grades[1:]))
+        with pytest.raises(ModelError) as exc:
+            load_model(path)
+        assert "costs" in exc.value.key and str(path) in str(exc.value)
+    path = write(tmp_path, with_cost_table(text, grades[:-1]))  # the loosest grade has no cost
+    with pytest.raises(ModelError) as exc:
+        load_model(path)
+    assert f"grade(s) {hi}" in str(exc.value) and f"{lo}..{hi}" in str(exc.value)
+
+
+def test_one_grade_spelled_twice_is_refused(shoe_last_dict: dict) -> None:
+    comp = next(iter(shoe_last_dict["components"].values()))
+    lo, hi = comp["grades"]
+    comp["cost"] = {"model": "table", "costs": {**{str(g): 1.0 for g in range(lo, hi + 1)}, lo: 2.0}}
+    with pytest.raises(ModelError, match="each grade once"):
+        machine_from_dict(shoe_last_dict)
+
+
+# -- the command line ---------------------------------------------------------------------------
+
+def test_integers_may_be_written_1e6_or_with_underscores() -> None:
+    parser = build_parser()
+    for text in ("1000000", "1_000_000", "1e6", "1E6"):
+        assert parser.parse_args(["simulate", "shoe_last", "--samples", text]).samples == 10**6
+
+
+BAD_ARGV = [
+    # (argv, words the one line must hold)
+    (["simulate", "shoe_last", "--samples", "1.5e0"], ["--samples", "1.5e0", "integer"]),
+    (["simulate", "shoe_last", "--samples", "100000000000000000000"], ["--samples", "<= 1e+09"]),
+    (["simulate", "shoe_last", "--samples", "-3"], ["--samples", "-3"]),
+    (["simulate", "shoe_last", "--method", "montecarlo"], ["simulate", "--method", "montecarlo", "exact, mc"]),
+    (["simulate", "shoe_last", "--method", "exakt"], ["did you mean 'exact'"]),
+    (["simulate", "shoe_last", "--distribution", "gaussian"], ["--distribution", "normal, uniform"]),
+    (["simulate", "shoe_last", "--radius", "nan"], ["--radius", "nan"]),
+    (["simulate", "shoe_last", "--radius", "inf"], ["--radius", "inf"]),
+    (["reproduce", "shoe_last"], ["reproduce", "'shoe_last'", "--model shoe_last", "usage: allocator reproduce"]),
+    (["reproduce", "--json"], ["reproduce", "--json", "usage: allocator reproduce"]),
+    (["allocate", "shoe_last", "--grade", "x guide rail=3"], ["allocate", "--grade", "usage: allocator allocate"]),
+    (["allocate", "shoe_last", "--target", "0.9999999999"], ["--target", "probability"]),
+    (["allocate", "shoe_last", "--target", "1"], ["--target"]),
+    (["allocate", "shoe_last", "--time-limit", "0"], ["--time-limit", "> 0"]),
+    (["pareto", "shoe_last", "--targets", "0.5:0.9999999999:3"], ["--targets"]),
+    (["pareto", "shoe_last", "--targets", "0.5:0.9:1e9"], ["--targets"]),
+    (["pareto", "shoe_last", "--budgets", "-5"], ["--budgets", "-5", ">= 0"]),
+    (["pareto", "shoe_last", "--budgets", "nan"], ["--budgets", "nan"]),
+    (["analyze", "shoe_last", "--pose", "z=350,x=-150,c=198,c=10"], ["--pose", "'c' twice"]),
+    (["analyze", "shoe_last", "--pose", "z=nan,x=-150,c=198"], ["--pose", "z=nan"]),
+    (["analyze", "shoe_last", "--pose", "z=inf,x=-150,c=198"], ["--pose", "z=inf"]),
+    (["analyze", "shoe_last", "--pose", "z=1e300,x=-150,c=198"], ["--pose", "1e+06"]),
+    (["analyze", "shoe_last", "--pose", "zz=350,x=-150,c=198"], ["zz", "did you mean 'z'"]),
+    (["analyze", "shoe_last", "--out", "", "--pose", POSE], ["--out", "empty"]),
+    (["analyze", "shoe_last", "--grid", "100000"], ["--grid", "100000"]),
+    (["check", "shoe_lst"], ["shoe_lst", "did you mean 'shoe_last'"]),
+    (["chek", "shoe_last"], ["chek", "did you mean 'check'"]),
+    (["check"], ["check", "MODEL", "usage: allocator check"]),
+    (["simulate", "shoe_last", "--scheme", "way3"], ["way3", "did you mean 'way2'", "shoe_last:"]),
+    (["simulate", "shoe_last", "--grade", "x guide rial=3"], ["did you mean 'x guide rail'"]),
+    (["simulate", "shoe_last", "--grade", "x guide rail=99"], ["x guide rail", "found 99", "1..10"]),
+    (["simulate", "vmc_3axis", "--station", "spindel"], ["spindel", "did you mean 'spindle'", "vmc_3axis:"]),
+    (["simulate", "shoe_last", "--angle-limit", "1e400urad"], ["--angle-limit"]),
+    (["allocate", "shoe_last", "--reference", "prim"], ["prim", "did you mean 'primary'"]),
+]
+
+
+@pytest.mark.parametrize("argv,words", BAD_ARGV, ids=[" ".join(a)[:60] for a, _ in BAD_ARGV])
+def test_bad_command_lines_are_one_line(capsys: pytest.CaptureFixture, argv: list[str], words: list[str]) -> None:
+    line = one_line(capsys, argv)
+    for w in words:
+        assert w in line, (w, line)
+    assert "site-packages" not in line and "models/" not in line  # built-in models by name
+
+
+def test_output_folder_errors_say_so(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    a_file = write(tmp_path, "not a folder", "a_file")
+    line = one_line(capsys, ["analyze", "shoe_last", "--pose", POSE, "--out", str(a_file)])
+    assert "output folder" in line and str(a_file) in line
+    line = one_line(capsys, ["analyze", "shoe_last", "--pose", POSE, "--out", str(a_file / "sub")])
+    assert "output folder" in line and str(a_file) in line
+
+
+# -- output folders stay whole -------------------------------------------------------------
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def staging_leftovers(folder: Path) -> list[str]:
+    return [p.name for p in folder.parent.iterdir() if ".staging-" in p.name]
+
+
+def old_report(tmp_path: Path) -> Path:
+    out = tmp_path / "out"
+    (out / "figures").mkdir(parents=True)
+    (out / "report.md").write_text("old report\n", encoding="utf-8")
+    (out / "figures" / "fig3_angle.png").write_bytes(b"old figure")
+    return out
+
+
+def test_staged_folder_new_is_one_rename_and_existing_keeps_other_files(tmp_path: Path) -> None:
+    new = tmp_path / "deep" / "new"
+    with StagedFolder(new) as stage:
+        (stage / "report.md").write_text("r\n", encoding="utf-8")
+        assert not new.exists()  # nothing visible until the block ends
+    assert snapshot(new) == {"report.md": b"r\n"} and staging_leftovers(new) == []
+    out = old_report(tmp_path)
+    (out / "notes.txt").write_text("mine\n", encoding="utf-8")
+    with StagedFolder(out) as stage:
+        (stage / "report.md").write_text("new report\n", encoding="utf-8")
+    assert snapshot(out) == {"figures/fig3_angle.png": b"old figure", "notes.txt": b"mine\n",
+                             "report.md": b"new report\n"}
+
+
+def test_a_failed_report_leaves_the_old_folder_as_it_was(capsys: pytest.CaptureFixture, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from allocator.report import study
+
+    out = old_report(tmp_path)
+    before = snapshot(out)
+
+    def broken(*args, **kwargs):
+        raise ModelError("x.toml", "sensitivity", "a failure half-way", "no failure")
+
+    monkeypatch.setattr(study, "sensitivity_analysis", broken)  # after the workspace figures are written
+    one_line(capsys, ["report", "vmc_3axis", "--out", str(out), "--samples", "0"])
+    assert snapshot(out) == before and staging_leftovers(out) == []
+
+
+def test_signals_are_held_back_while_a_folder_moves_into_place() -> None:
+    order = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            order.append("moved")
+        order.append("after")  # not reached: the interrupt lands as the block ends
+    assert order == ["moved"]
+
+
+def subprocess_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
+def test_an_interrupted_report_leaves_the_old_folder_and_one_line(tmp_path: Path, sig: int, code: int,
+                                                                   word: str) -> None:
+    out = old_report(tmp_path)
+    before = snapshot(out)
+    proc = subprocess.Popen([sys.executable, "-m", "allocator", "report", "vmc_3axis", "--out", str(out),
+                             "--samples", "0", "--progress"], cwd=tmp_path, env=subprocess_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Wait until the run is inside the study (its first progress line), then interrupt it.
+    first = proc.stderr.readline()
+    assert "workspace analysis" in first, first
+    time.sleep(0.5)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("[")]
+    assert proc.returncode == code, err
+    assert lines == [f"allocator: {word}"], err
+    assert snapshot(out) == before and staging_leftovers(out) == []
+
+
+# -- progress -----------------------------------------------------------------------------------
+
+def test_progress_is_off_for_pipes_and_quiet_on_when_asked() -> None:
+    from argparse import Namespace
+
+    from allocator.cli.progress import Progress
+
+    assert Progress.from_args(Namespace(quiet=False, progress=True)).enabled
+    assert not Progress.from_args(Namespace(quiet=True, progress=False)).enabled
+    assert not Progress.from_args(Namespace(quiet=False, progress=False)).enabled  # pytest's stderr is no tty
+
+
+def test_search_progress_reports_each_step_at_most_once_a_second() -> None:
+    from allocator.cli.progress import Progress
+
+    stream = io.StringIO()
+    report = Progress(True, stream).search("pareto")
+    base = {"master_solves": 3, "cuts": {"initial": 4, "tangent": 2}, "lower_bound": 90.0, "upper_bound": 100.0}
+    for t, target in ((0.5, 0.6), (1.2, 0.6), (1.5, 0.6), (2.3, 0.6), (2.4, 0.7)):
+        report({**base, "elapsed_s": t, "target": target})
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 3, lines  # 0.5 s: too early; 1.5 s: within the second of 1.2 s
+    assert "target 0.6: 1.2 s" in lines[0] and "target 0.7: 2.4 s" in lines[2]
+    assert "6 cuts" in lines[0] and "gap 10.00 %" in lines[0]
+    assert Progress(False).search("pareto") is None
+
+
+def test_report_progress_goes_to_stderr_only_when_asked(capsys: pytest.CaptureFixture, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from allocator.report import study
+
+    # The sections themselves are not the point here: stop after the first two.
+    def stop(*args, **kwargs):
+        raise ModelError("x.toml", "stop", "a planned stop", "none")
+
+    monkeypatch.setattr(study, "sensitivity_analysis", stop)
+    main(["report", "vmc_3axis", "--out", str(tmp_path / "a"), "--samples", "0", "--progress"])
+    err = capsys.readouterr().err
+    assert "] workspace analysis" in err and "] sensitivity" in err
+    main(["report", "vmc_3axis", "--out", str(tmp_path / "b"), "--samples", "0", "--quiet"])
+    err = capsys.readouterr().err
+    assert "workspace analysis" not in err and len(err.splitlines()) == 1
