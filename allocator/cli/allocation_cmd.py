@@ -84,6 +84,7 @@ def run_allocate(args: argparse.Namespace) -> int:
     poses = _poses(args)
     stations = [machine.station(s).name for s in args.station] if args.station else None
     _check_inputs(machine, args, poses)
+    args.progress_line("exact least-cost search")
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=stations, poses=poses,
         robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
@@ -197,6 +198,7 @@ def run_pareto(args: argparse.Namespace) -> int:
     else:
         constraints = [(machine.station(s).name, p) for s in stations for p in poses]
     problem = design.build_problem(machine, constraints, target=targets[0], radius=args.radius, angle_limit=theta)
+    args.progress_line(f"Pareto front, {len(targets)} target(s)")
     front = pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit,
                          progress=args.progress_line.search("pareto"))
     schemes = {}

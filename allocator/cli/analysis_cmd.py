@@ -55,9 +55,11 @@ def run_analyze(args: argparse.Namespace) -> int:
         emit(args, section.data, section.text, "analyze_pose")
         return 0
     stations = [machine.station(args.station).name] if args.station else None
+    args.progress_line("max-error pose over stations x workspace, station comparison, sweeps")
     section = workspace_analysis(machine, out, stations=stations, grid=grid)
     # Fig. 3(b): the tool frame's angular error through the max-error pose of the workspace.
     mp = section.data["max_pose"]
+    args.progress_line("orientation sweep")
     orient = orientation_analysis(machine, out, station=mp["station"], fixed=mp["pose"])
     section.data.update(orient.data)
     section.figures.update(orient.figures)
@@ -76,9 +78,11 @@ def run_sensitivity(args: argparse.Namespace) -> int:
         station = machine.station(args.station or 1).name
     else:
         stations = [machine.station(args.station).name] if args.station else None
+        args.progress_line("max-error pose over stations x workspace")
         best = workspace.max_error_pose(machine, stations=stations)
         station, pose = best.station, best.pose
     grades = grades_from_args(machine, args)
+    args.progress_line("Eq. (6) sensitivities over the workspace")
     section = sensitivity_analysis(machine, station, pose, grades, out, grid=grid)
     emit(args, section.data, section.text + "".join(f"\n  wrote {p}" for p in section.figures.values()), "sensitivity")
     return 0

@@ -59,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise AllocatorError(f"--samples: found {args.samples}; allowed: a positive integer")
     theta = angle_limit_from_args(args)
+    if not args.pose:
+        args.progress_line("critical pose")
     station, pose = where(machine, grades, args)
     exact = synthesis.probability(machine, grades, station=station, pose=pose, radius=args.radius,
                                   distribution=args.distribution)
@@ -75,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     methods = ("mc", "paper", "qmc") if args.method == "all" else (() if args.method == "exact" else (args.method,))
     for method in methods:
+        args.progress_line(f"{method}: {args.samples:,d} samples")
         est = montecarlo.simulate(machine, grades, station=station, pose=pose, radius=args.radius,
                                   samples=args.samples, seed=args.seed, method=method,
                                   distribution=args.distribution)
