@@ -7,8 +7,9 @@ and must end either normally (exit 0: the mutation left a valid input) or with e
 work behind a valid command line (Monte Carlo, the exact search, a whole report) is
 replaced by a sentinel, because the point is that input is checked before it starts.
 
-``python -m tests.test_fuzz N`` runs a larger campaign of N random cases per family and
-prints the failures grouped by class (the figures quoted in the change notes).
+``python -m tests.test_fuzz N [OUT.json [SEED]]`` runs a larger campaign: N model-file cases
+and N command lines from a seeded generator, the failures grouped by class (the figures
+quoted in the change notes, ``experiments/results/fuzz_campaign.json``).
 """
 
 from __future__ import annotations
@@ -204,6 +205,14 @@ def _stop(*args, **kwargs):
     raise Reached
 
 
+def _stop_after_loading(*args, **kwargs):
+    """``study(model, out, ...)`` / ``reproduce(out, model=...)``: they load the model first."""
+    from allocator.model import load_model
+
+    load_model(kwargs["model"] if "model" in kwargs else args[0])
+    raise Reached
+
+
 ALWAYS_BAD = {"", " ", "nan", "inf", "-inf", "1e400", "100000000000000000000", "z=nan,x=0,c=0", "z=inf,x=0,c=0",
               "z=350,x=-150,c=198,c=10"}
 """Values no option but a folder name may take: a command line holding one must be refused."""
@@ -273,12 +282,13 @@ def heavy_work_stubbed():
     """Replace the expensive steps behind a valid command line by the ``Reached`` sentinel."""
     from allocator.cli import allocation_cmd, report_cmd, reproduce_cmd, simulate_cmd
 
-    patches = [(allocation_cmd.design, "allocate"), (allocation_cmd, "pareto_front"),
-               (simulate_cmd.montecarlo, "simulate"), (report_cmd, "study"), (reproduce_cmd, "reproduce")]
-    saved = [(obj, name, getattr(obj, name)) for obj, name in patches]
+    patches = [(allocation_cmd.design, "allocate", _stop), (allocation_cmd, "pareto_front", _stop),
+               (simulate_cmd.montecarlo, "simulate", _stop), (report_cmd, "study", _stop_after_loading),
+               (reproduce_cmd, "reproduce", _stop_after_loading)]
+    saved = [(obj, name, getattr(obj, name)) for obj, name, _ in patches]
     try:
-        for obj, name in patches:
-            setattr(obj, name, _stop)
+        for obj, name, stub in patches:
+            setattr(obj, name, stub)
         yield
     finally:
         for obj, name, value in saved:
@@ -384,14 +394,14 @@ def test_malformed_command_lines_end_in_one_line(scratch: Path, model: str, data
 
 # -- the campaign ----------------------------------------------------------------------------
 
-def campaign(n: int) -> dict:
+def campaign(n: int, seed: int = 0) -> dict:
     """``n`` random cases per family; failures counted by class and by exception."""
     import random
 
     results: Counter = Counter()
     cases: Counter = Counter()
     examples: dict[str, str] = {}
-    rng = random.Random(0)
+    rng = random.Random(seed)
     r = Draws(rng)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -418,7 +428,7 @@ def campaign(n: int) -> dict:
 if __name__ == "__main__":  # pragma: no cover
     import json
 
-    out = campaign(int(sys.argv[1]) if len(sys.argv) > 1 else 500)
+    out = campaign(int(sys.argv[1]) if len(sys.argv) > 1 else 500, int(sys.argv[3]) if len(sys.argv) > 3 else 0)
     print(json.dumps({k: v for k, v in out.items() if k != "examples"}, indent=1))
     if len(sys.argv) > 2:
         Path(sys.argv[2]).write_text(json.dumps(out, indent=1), encoding="utf-8")
