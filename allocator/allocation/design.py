@@ -37,8 +37,8 @@ def component_cost(component: Component, grade: int) -> float:
     """
     if component.cost is None:
         raise AllocatorError(
-            f"component {component.name!r} has no cost model; allowed: add cost = {{ model = \"table\" | "
-            "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... } to its table in the model file"
+            f"components.{component.name}.cost: found nothing (no cost model); allowed: cost = {{ model = \"table\" | "
+            "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... } in the component's table of the model file"
         )
     from allocator.model import standards
 

@@ -193,8 +193,8 @@ def _is_builtin(word: str) -> bool:
 def add_common_flags(parsers: Sequence[argparse.ArgumentParser]) -> None:
     """``--quiet`` / ``--progress`` on every command (stderr progress; see :mod:`.progress`)."""
     for p in parsers:
-        if any("--quiet" in a.option_strings for a in p._actions):
-            continue
+        if any({"--quiet", "--progress"} & set(a.option_strings) for a in p._actions):
+            continue  # the command defines its own
         group = p.add_mutually_exclusive_group()
         group.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
         group.add_argument("--progress", action="store_true",
