@@ -163,12 +163,31 @@ def cost_table(data: bytes, r: "Draws") -> bytes:
     return data[: m.start()] + f'cost = {{ model = "table", costs = {{ {table} }} }}'.encode() + data[m.end():]
 
 
+CORRELATION_VALUES = ("0.8", "-1", "1", "1.5", "nan", "1e400", "99999999999999999999", '"x"', "[]")
+
+
+def add_correlation(data: bytes, r: "Draws") -> bytes:
+    """Append a [[correlations]] group over a pattern or the components, with a drawn coefficient,
+    or give a component a drawn error shape."""
+    if r.coin():
+        spots = list(re.finditer(rb"^grades = .*$", data, re.M))
+        shape = r.choice(('"uniform"', '"truncated_normal"', '"cauchy"', '""', "1", "[]"))
+        m = r.choice(spots)
+        return data[: m.end()] + b"\ndistribution = " + shape.encode() + data[m.end():]
+    names = re.findall(rb'^\[components\.("[^"]+"|\w+)\]', data, re.M)
+    who = r.choice((b'parameters = ["*.pos.e*"]', b'parameters = ["*"]', b'parameters = ["nope"]',
+                    b"components = [" + b", ".join(names[:2]) + b"]", b"components = []"))
+    rho = r.choice(CORRELATION_VALUES).encode()
+    return data + b"\n[[correlations]]\n" + who + b"\ncoefficient = " + rho + b"\n"
+
+
 MODEL_MUTATIONS: dict[str, tuple[str, Callable]] = {
     "byte_flip": ("byte", byte_flip), "byte_insert": ("byte", byte_insert), "truncate": ("byte", truncate),
     "delete_line": ("structural", delete_line), "duplicate_line": ("structural", duplicate_line),
     "swap_lines": ("structural", swap_lines), "drop_table": ("structural", drop_table),
     "replace_number": ("semantic", replace_number), "replace_string": ("semantic", replace_string),
     "replace_cost_key": ("semantic", replace_cost_key), "cost_table": ("semantic", cost_table),
+    "add_correlation": ("semantic", add_correlation),
 }
 
 
