@@ -317,6 +317,8 @@ def heavy_work_stubbed():
 def model_case(tmp: Path, model: str, mutation: str, r: "Draws") -> tuple[str, str | None, str]:
     data = TEXTS[model]
     for _ in range(r.int(1, 2)):
+        if not data:
+            break  # truncated to nothing: no second mutation to apply
         data = MODEL_MUTATIONS[mutation][1](data, r)
     path = tmp / f"{model}.toml"
     path.write_bytes(data)
