@@ -4,7 +4,10 @@ For one station at a fixed pose the error is ``e = f(δ)``, a CasADi Function of
 the ``n`` error parameters only. The kernel draws ``δ``, evaluates ``f`` exactly
 (the nonlinear chain, in generated C) and counts ``‖e‖ ≤ r``, in chunks spread
 over threads, so that neither memory nor the result depends on the number of
-samples per chunk or on the thread count.
+samples per chunk or on the thread count. The generated C runs blocks of
+:attr:`MonteCarloKernel.lanes` samples per vector instruction
+(:mod:`allocator.compiled.soa`); a sample's draws and ‖e‖ do not depend on the
+block it falls in.
 
 Distributions, per parameter ``k`` with ``scale[k] = s_k``:
 
@@ -182,6 +185,18 @@ class MonteCarloKernel:
     def compiled(self) -> bool:
         """True when the kernel runs in generated C."""
         return self._batch.compiled
+
+    @property
+    def lanes(self) -> int:
+        """Samples per vector block of the compiled kernel; 0 for the scalar driver or the VM."""
+        library = self._batch.library
+        return library.lanes if library is not None else 0
+
+    @property
+    def march(self) -> str:
+        """The ``-march`` flag the kernel was compiled with ('' for the compiler default or the VM)."""
+        library = self._batch.library
+        return library.march if library is not None else ""
 
     @property
     def fallback_reason(self) -> str:
