@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import math
 import sys
 from pathlib import Path
@@ -127,27 +129,23 @@ def grades_from_args(machine: Machine, args: argparse.Namespace) -> str | dict[s
 def emit(args: argparse.Namespace, data: Mapping[str, Any], text: str, name: str) -> None:
     """Print JSON (``--json``) or text, and write ``<out>/<name>.json`` when ``--out`` is set.
 
-    Under :func:`run_command` ``args.out`` is the staging folder: paths in the output name
-    the final folder, and the output is printed once the folder is in place.
+    Under :func:`run_command` ``args.out`` is the staging folder and stdout is held until
+    the folder is in place (paths then name the final folder).
     """
     body = to_json(data) if getattr(args, "json", False) else text.rstrip("\n") + "\n"
     if getattr(args, "out", None):
         write_json(Path(args.out) / f"{name}.json", data)
-    final = getattr(args, "final_out", None)
-    if final is not None:
-        body = body.replace(str(args.out), str(final))
-        args.deferred.append(body)
-    else:
-        sys.stdout.write(body)
+    sys.stdout.write(body)
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Run ``args.func`` with an output folder that is written whole or not at all.
 
     A command with ``--out`` writes into a staging folder (``args.out`` points there while
-    it runs); when it returns, the folder is moved into place and its output printed. When
-    it fails or is interrupted, the staging folder goes and the old ``--out`` stays as it
-    was. Commands that stage their own folder (``report``, ``reproduce``) set
+    it runs) and its stdout is held; when it returns, the folder is moved into place and
+    the output printed, with the staging folder's path replaced by ``--out``. When it
+    fails or is interrupted, the staging folder goes, the old ``--out`` stays as it was and
+    nothing is printed but the one error line. Commands that stage their own folder (``report``, ``reproduce``) set
     ``stages_itself``. ``args.progress_line`` is the command's :class:`Progress`.
     """
     from .progress import Progress
@@ -159,12 +157,13 @@ def run_command(args: argparse.Namespace) -> int:
             check_out(out)
         return int(args.func(args) or 0)
     check_out(out)
-    args.final_out, args.deferred = out, []
+    held = io.StringIO()
     with StagedFolder(out, last=f"{args.command}.json") as stage:
         args.out = str(stage)
-        rc = int(args.func(args) or 0)
+        with contextlib.redirect_stdout(held):
+            rc = int(args.func(args) or 0)
     args.out = out
-    sys.stdout.write("".join(args.deferred))
+    sys.stdout.write(held.getvalue().replace(str(stage), str(out)))
     return rc
 
 
