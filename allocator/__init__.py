@@ -23,6 +23,10 @@ beside them :mod:`allocator.prob` (exact probabilities on arrays), :mod:`allocat
 (generated C) and :mod:`allocator.cli`.
 """
 
+# First: when this process is the allocator command, Ctrl-C while the libraries load ends in
+# one line (importing the module installs the handler; allocator.cli.main takes over later).
+from .cli import interrupts as _cli_interrupts  # noqa: E402, F401
+
 import importlib
 import importlib.abc
 import importlib.util

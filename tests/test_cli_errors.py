@@ -381,3 +381,33 @@ def test_report_progress_goes_to_stderr_only_when_asked(capsys: pytest.CaptureFi
     main(["report", "vmc_3axis", "--out", str(tmp_path / "b"), "--samples", "0", "--quiet"])
     err = capsys.readouterr().err
     assert "workspace analysis" not in err and len(err.splitlines()) == 1
+
+
+def test_ctrl_c_while_the_command_starts_is_one_line(tmp_path: Path) -> None:
+    # The package installs its startup handler first thing when it is the allocator command:
+    # an interrupt at any moment after that (the numerical libraries still loading) is one
+    # line and exit 130, or, once the command has finished, nothing at all. -X importtime
+    # tells when the handler's module is in (before it, Python is still finding the package).
+    for delay in (0.0, 0.05, 0.15, 0.3):
+        proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "allocator", "check", "shoe_last"],
+                                cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        while "allocator.cli.interrupts" not in (proc.stderr.readline() or "allocator.cli.interrupts"):
+            pass
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+        lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("import time:")]
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, (delay, err[-2000:])
+        if proc.returncode == 130:
+            assert lines == ["allocator: interrupted"], (delay, lines)
+        else:
+            assert out.rstrip().endswith("ok") and lines == [], (delay, proc.returncode, lines)
+
+
+def test_importing_the_library_leaves_the_signal_handlers_alone() -> None:
+    code = ("import signal, allocator; assert signal.getsignal(signal.SIGINT) is signal.default_int_handler; "
+            "assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL")
+    proc = subprocess.run([sys.executable, "-c", code], env=subprocess_env(), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr

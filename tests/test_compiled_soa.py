@@ -56,7 +56,7 @@ tool_point = [0.0, 0.0, -120.0]
 
 [components."table bearing"]
 grades = [4, 6]
-cost = { model = "table", costs = { "4" = 500.0, "6" = 200.0 } }
+cost = { model = "table", costs = { "4" = 500.0, "5" = 330.0, "6" = 200.0 } }
 [[components."table bearing".governs]]
 parameters = ["bed-table.mot.e*"]
 table = "gbt1184_B4"
@@ -69,7 +69,7 @@ span = 300.0
 
 [components."slide guide"]
 grades = [4, 6]
-cost = { model = "table", costs = { "4" = 420.0, "6" = 150.0 } }
+cost = { model = "table", costs = { "4" = 420.0, "5" = 260.0, "6" = 150.0 } }
 [[components."slide guide".governs]]
 parameters = ["bed-slide.mot.e*"]
 table = "gbt1184_B1"
