@@ -71,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise AllocatorError(f"--samples: found {args.samples}; allowed: a positive integer")
     theta = angle_limit_from_args(args)
+    if not args.pose:
+        args.progress_line("critical pose")
     station, pose = where(machine, grades, args)
     exact = synthesis.probability(machine, grades, station=station, pose=pose, radius=args.radius,
                                   distribution=args.distribution)
@@ -94,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
     if scheduler is not None and "mc" not in methods:
         sys.stderr.write("allocator: --scheduler applies to --method mc; running in-process\n")
     for method in methods:
+        args.progress_line(f"{method}: {args.samples:,d} samples")
         if method == "is":
             lines += _importance(machine, grades, station, pose, args, data)
             continue
