@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
 
             with warnings.catch_warnings():
                 warnings.simplefilter("default")
+                # Unclosed-file notes left by an interrupted import are for developers.
+                warnings.simplefilter("ignore", ResourceWarning)
                 return int(run_command(args) or 0)
         except AllocatorError as exc:
             print(f"allocator: error: {_one_line(str(exc))}", file=sys.stderr)
@@ -83,10 +85,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         except KeyboardInterrupt:
             print("allocator: interrupted", file=sys.stderr)
-            return 130
+            return interrupts.leave(130)
         except interrupts.Terminated:
             print("allocator: terminated", file=sys.stderr)
-            return 143
+            return interrupts.leave(143)
     return 2  # pragma: no cover - every path above returns
 
 

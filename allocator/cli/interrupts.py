@@ -17,8 +17,31 @@ class Terminated(BaseException):
     """SIGTERM arrived. A BaseException like KeyboardInterrupt: ``except Exception`` must not swallow it."""
 
 
+_received: list[int] = []
+"""Signals that arrived inside :func:`handled`. The handler raises at once as well; the
+record is for :func:`check`, because an exception raised while the interpreter runs a
+finaliser or a garbage-collection callback is printed and dropped, not propagated."""
+
+
 def _on_term(signum: int, frame: object) -> None:
+    _received.append(signum)
     raise Terminated
+
+
+def _on_int(signum: int, frame: object) -> None:
+    _received.append(signum)
+    raise KeyboardInterrupt
+
+
+def check() -> None:
+    """Raise again a signal that arrived but whose exception was lost (see ``_received``).
+
+    Called at each progress step, so a lost interrupt still ends the run before it writes.
+    """
+    if _received:
+        signum = _received[-1]
+        _received.clear()
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
 @contextlib.contextmanager
@@ -31,14 +54,16 @@ def handled() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    _received.clear()
     old_term = signal.signal(signal.SIGTERM, _on_term)
     # A run started with SIGINT ignored (nohup, a background job) keeps ignoring it.
     old_int = signal.getsignal(signal.SIGINT)
     if old_int is not signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, _on_int)
     try:
         yield
     finally:
+        _received.clear()
         signal.signal(signal.SIGTERM, old_term)
         if old_int is not None:
             signal.signal(signal.SIGINT, old_int)
@@ -52,6 +77,25 @@ def invoked_as_command() -> bool:
         i = argv.index("-m")
         return argv[i + 1:i + 2] == ["allocator"]
     return len(argv) > 1 and Path(argv[1]).name == "allocator"
+
+
+def leave(code: int) -> int:
+    """The exit code of an interrupted command, final in the ``allocator`` process itself.
+
+    Once a KeyboardInterrupt has passed through code a C extension ran (``PyRun_*``), the
+    interpreter remembers it and, at exit, kills itself with SIGINT whatever the exit code
+    was (status −2 instead of 130, seen under load). The command has already cleaned up
+    and said its one line, so it flushes and ends here; in-process callers (tests, other
+    programs) get the code back.
+    """
+    if not invoked_as_command() or threading.current_thread() is not threading.main_thread():
+        return code
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _startup_signal(signum: int, frame: object) -> None:

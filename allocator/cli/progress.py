@@ -13,6 +13,8 @@ import sys
 import time
 from typing import Callable, TextIO
 
+from allocator.cli import interrupts
+
 
 class Progress:
     """Writes ``[  3.2 s] what`` lines to a stream, or nothing when disabled.
@@ -45,6 +47,7 @@ class Progress:
 
     def __call__(self, message: str) -> None:
         """One progress line (the start of a step)."""
+        interrupts.check()
         if not self.enabled:
             return
         out = self.stream or sys.stderr
