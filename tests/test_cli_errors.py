@@ -411,3 +411,23 @@ def test_importing_the_library_leaves_the_signal_handlers_alone() -> None:
     proc = subprocess.run([sys.executable, "-c", code], env=subprocess_env(), capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_signal_whose_exception_was_dropped_ends_the_run_at_the_next_step() -> None:
+    # An exception raised by a signal handler while a finaliser runs is dropped by the
+    # interpreter; the record makes the next progress step raise it again, even with
+    # progress lines switched off.
+    from allocator.cli import interrupts
+    from allocator.cli.progress import Progress
+
+    class Dropper:
+        def __del__(self) -> None:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with interrupts.handled():
+        Dropper()  # the KeyboardInterrupt raised inside __del__ is printed and dropped
+        time.sleep(0.01)
+        with pytest.raises(KeyboardInterrupt):
+            Progress(False)("next step")
+        Progress(False)("and only once")
