@@ -83,6 +83,13 @@ def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
     return [parse_pose(p) for p in args.pose] if args.pose else None
 
 
+def _cuts_text(cuts: dict) -> str:
+    """``10 cuts (1 hull, 9 no-good)`` for a result's cut counts."""
+    total = sum(int(v) for v in cuts.values())
+    parts = ", ".join(f"{int(v)} {k.replace('_', '-')}" for k, v in cuts.items() if v)
+    return f"{total} cuts" + (f" ({parts})" if parts else "")
+
+
 def run_allocate(args: argparse.Namespace) -> int:
     machine = load(args)
     grid = parse_grid(args.grid, machine)
@@ -113,7 +120,7 @@ def run_allocate(args: argparse.Namespace) -> int:
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
         + ", ".join(f"{k}={v:.4g}" for k, v in res.critical.pose.items()),
-        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.iterations} MILP solves, {a.nodes} nodes, cuts {a.cuts}, {len(res.constraints)} poses, "
+        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.iterations} MILP solves, {a.nodes} nodes, {_cuts_text(a.cuts)}, {len(res.constraints)} poses, "
         f"{res.exact_time_s:.2f} s exact search over {res.pose_rounds} pose round(s), {res.solve_time_s:.2f} s in all)",
     ]
     if theta is not None:
