@@ -11,14 +11,13 @@ import pytest
 
 import allocator
 from allocator import sigmas
-from allocator.compiled import MonteCarloKernel, codegen, soa
+from allocator.compiled import MonteCarloKernel, codegen, rng, soa
 from allocator.errors import AllocatorError
 from allocator.kinematics.errormodel import error_model
 
 needs_cc = pytest.mark.skipif(codegen.find_compiler()[0] is None, reason="no C compiler on this machine")
 
-# A machine written here: a tilting rotary table and a cross slide, 15 error parameters
-# (15 × 4 lanes is not a multiple of 8, which exercises the padding of the rejection flags).
+# A machine written here: a tilting rotary table and a cross slide, 15 error parameters.
 SMALL_MACHINE = """
 [machine]
 name = "tilt table and cross slide"
@@ -281,6 +280,14 @@ def test_instruction_level_does_not_change_the_numbers(cache, monkeypatch):
     assert plain.march == "" and plain.lanes == soa.LANES[0]
     got = plain.sample(scale, radius=0.05, n_samples=30_000, seed=8, return_values=True)
     np.testing.assert_array_equal(got.values, default.values)
+    # x86-64-v3: four lanes with AVX2 gathers for the ziggurat tables (the default here may
+    # be AVX-512 with eight lanes, and "none" takes the plain lane loops).
+    if codegen._CPU_V3 <= codegen._cpu_flags():
+        monkeypatch.setenv("ALLOCATOR_MARCH", "x86-64-v3")
+        avx2 = MonteCarloKernel(fun, cache_dir=cache)
+        assert avx2.march == "-march=x86-64-v3" and avx2.lanes == soa.LANES[0]
+        got = avx2.sample(scale, radius=0.05, n_samples=30_000, seed=8, return_values=True)
+        np.testing.assert_array_equal(got.values, default.values)
     monkeypatch.setenv("ALLOCATOR_MARCH", "pentium")
     with pytest.raises(AllocatorError, match="ALLOCATOR_MARCH: found 'pentium'"):
         codegen.target_flags()
@@ -319,3 +326,32 @@ def test_compiler_refusing_march_is_asked_again_without_it(tmp_path, monkeypatch
     got = kernel.sample(scale, radius=0.05, n_samples=20_001, seed=3, return_values=True)
     np.testing.assert_array_equal(got.values, want.values)
     assert got.n_within == want.n_within
+
+
+@needs_cc
+@pytest.mark.parametrize("march", ["default", "none"])
+def test_lane_draws_equal_the_numpy_stream_beyond_64_parameters(march, cache, monkeypatch):
+    # 70 parameters: the block's bitmap of parameters with rejected slots spans two words, and
+    # with σ = 1 about one block in three has rejected slots in both words. A linear f with
+    # distinct weights makes ‖e‖ a function of every draw, so the kernel's ‖e‖ equal the VM's
+    # on the numpy reference draws only if every lane draw equals rng.standard_normals.
+    if march == "none":
+        monkeypatch.setenv("ALLOCATOR_MARCH", "none")
+    n_par = 70
+    d = ca.SX.sym("d", n_par)
+    weights = 1.0 + np.arange(n_par) / 7.0
+    e = ca.vertcat(ca.dot(ca.DM(weights), d), d[0] * d[n_par - 1], d[33] - d[64])
+    fun = ca.Function("wide", [d], [e])
+    kernel = MonteCarloKernel(fun, cache_dir=cache, chunk_size=1001)
+    assert kernel.lanes in soa.LANES
+    scale = np.linspace(0.5, 2.0, n_par)
+    n = 6_003
+    key = rng.stream_key(21)
+    unit = rng.standard_normals(key, 0, n * n_par).reshape(n, n_par)
+    words = rng._first_words(key, 0, n * n_par)
+    rejected = (words >> np.uint64(12)) >= rng.ziggurat_tables()[0][(words & np.uint64(0xFF)).astype(np.intp)]
+    assert np.count_nonzero(rejected.reshape(n, n_par)[:, 64:]) > 50  # the second word is used
+    want = _vm_values(fun, scale * unit)
+    got = kernel.sample(scale, radius=_between(want), n_samples=n, seed=21, return_values=True)
+    np.testing.assert_array_equal(got.values, want)
+    np.testing.assert_array_equal(kernel.draw(scale, seed=21, stop=n), scale * unit)

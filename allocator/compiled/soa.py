@@ -31,10 +31,16 @@ take the exact libm ``sin``/``cos`` lane by lane. A Monte Carlo count can
 then differ from the VM's only for a sample whose ``‖e‖²`` lies within a few
 ulp of ``r²``.
 
-The counter-based draws of :mod:`allocator.compiled.rng` are vectorised too:
-SplitMix64 words, the ziggurat's table look-ups and its first-word acceptance
-for all lanes at once, with the rare rejections (1.5 % of slots) finished lane by
-lane by the scalar routine, so the numbers are the same as the scalar stream.
+The counter-based draws of :mod:`allocator.compiled.rng` are vectorised too,
+in explicit lane vectors (the same loop left to the compiler's vectoriser ran
+the draws at about a third of the speed): SplitMix64 words, the ziggurat's two
+table look-ups (hardware gathers on AVX2 and AVX-512) and its first-word
+acceptance for all lanes at once. Rejected slots (1.5 %) are only noted in the
+vector pass, as a lane mask per parameter and a bitmap of parameters, and are
+finished after it by the scalar routine, so the numbers are the same as the
+scalar stream. Finishing them inside the vector pass, behind a branch per
+parameter (taken for one parameter in nine with eight lanes, so poorly
+predicted), cost more than all the other draws together.
 
 :func:`lane_program` returns ``None`` for functions it cannot write (MX
 functions that do not expand, operations outside :data:`UNARY` /
@@ -239,71 +245,93 @@ static inline alc_v alc_vcos(alc_v x) {{
   return y;
 }}
 
-/* The counter-based stream of rng.py for the ALC_NP x ALC_L slots of one block, written
-   as one flat loop for the compiler's vectoriser (entry j = k * ALC_L + l is parameter k
-   of lane l); rejected slots (1.5 %) are finished by the scalar routine, so every
-   number equals alc_rng_normal's / alc_rng_uniform's. */
-typedef union {{ double d; uint64_t u; }} alc_bits;
-#define ALC_NREJ ((ALC_NP * ALC_L + 7) / 8 * 8)
+/* The counter-based stream of rng.py for the ALC_NP x ALC_L slots of one block (entry
+   j = k * ALC_L + l is parameter k of lane l), written in explicit lane vectors: left to
+   the auto-vectoriser the same loop ran at a third of this speed. The ziggurat's two
+   table look-ups are hardware gathers where the target has them (AVX2, AVX-512);
+   rejected slots (1.5 %) are finished by the scalar routine, so every number equals
+   alc_rng_normal's / alc_rng_uniform's. */
+#if defined(__AVX512F__) || defined(__AVX2__)
+#include <immintrin.h>
+#endif
 {_slot_tables(n_params)}
+static inline alc_u alc_vmix(alc_u z) {{
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+  return z ^ (z >> 31);
+}}
+static inline void alc_zig_lookup(alc_u idx, alc_v* restrict w, alc_u* restrict k) {{
+#if ALC_L == 8 && defined(__AVX512F__)
+  *w = (alc_v)_mm512_i64gather_pd((__m512i)idx, alc_zig_wi, 8);
+  *k = (alc_u)_mm512_i64gather_epi64((__m512i)idx, (const void*)alc_zig_ki, 8);
+#elif ALC_L == 4 && defined(__AVX2__)
+  *w = (alc_v)_mm256_i64gather_pd(alc_zig_wi, (__m256i)idx, 8);
+  *k = (alc_u)_mm256_i64gather_epi64((const long long*)alc_zig_ki, (__m256i)idx, 8);
+#else
+  int alc_l;
+  ALC_LANE {{ (*w)[alc_l] = alc_zig_wi[idx[alc_l]]; (*k)[alc_l] = alc_zig_ki[idx[alc_l]]; }}
+#endif
+}}
+/* Lane l of a comparison result as bit l. */
+static inline unsigned alc_lane_bits(alc_i m) {{
+#if ALC_L == 8 && defined(__AVX512DQ__)
+  return (unsigned)_mm512_movepi64_mask((__m512i)m);
+#elif ALC_L == 4 && defined(__AVX2__)
+  return (unsigned)_mm256_movemask_pd((__m256d)m);
+#else
+  unsigned bits = 0;
+  int alc_l;
+  ALC_LANE bits |= (unsigned)(m[alc_l] & 1) << alc_l;
+  return bits;
+#endif
+}}
+#define ALC_NWORDS ((ALC_NP + 63) / 64)
 static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double* restrict scale,
                              double* restrict out) {{
-  unsigned char reject[ALC_NREJ] __attribute__((aligned(8)));
-  int64_t any = 0;
-  int j;
-  for (j = ALC_NP * ALC_L; j < ALC_NREJ; ++j) reject[j] = 0;
   /* key + (base + l·n + k)·γ = (key + base·γ) + (l·n + k)·γ: one table add per word. */
   uint64_t zbase = key + base * 0x9E3779B97F4A7C15ULL;
-  if (mode == 0) {{
-    for (j = 0; j < ALC_NP * ALC_L; ++j) {{
-      uint64_t k = (uint64_t)j / ALC_L;
-      uint64_t z = zbase + alc_slot_gamma[j];
-      uint64_t idx, m;
-      alc_bits a, x;
-      int64_t r;
-      z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
-      z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
-      z = z ^ (z >> 31);
+  unsigned char lanes[ALC_NP];
+  uint64_t params[ALC_NWORDS] = {{0}};
+  int k, word;
+  for (k = 0; k < ALC_NP; ++k) {{
+    alc_u z, idx, m, ki;
+    alc_v x, wi;
+    memcpy(&z, alc_slot_gamma + k * ALC_L, sizeof z);
+    z = alc_vmix(z + zbase);
+    if (mode == 0) {{
       idx = z & 0xFF;
       m = z >> 12;
-      /* m < 2^52: OR-ed into the mantissa of 2^52, minus 2^52, it is (double)m exactly. */
-      a.u = m | 0x4330000000000000ULL;
-      x.d = (a.d - 0x1p52) * alc_zig_wi[idx];
-      x.u ^= (z & 0x100) << 55;
-      r = (int64_t)(m >= alc_zig_ki[idx]);
-      reject[j] = (unsigned char)r;
-      any |= r;
-      out[j] = scale[k] * x.d;
-    }}
-    /* About one slot in 67 (1.5 %) is rejected: find them eight flags at a time, so that the
-       scan costs 1/8 of the branches (and their mispredictions) of a plain loop. */
-    if (any)
-      for (j = 0; j < ALC_NREJ; j += 8) {{
-        uint64_t flags;
-        memcpy(&flags, reject + j, 8);
-        while (flags) {{
-          int at = j + __builtin_ctzll(flags) / 8;
-          uint64_t k = (uint64_t)at / ALC_L, l = (uint64_t)at % ALC_L;
-          out[at] = scale[k] * alc_rng_normal_slow(key, base + l * ALC_NP + k);
-          flags &= flags - 1;
-        }}
-      }}
-  }} else {{
-    for (j = 0; j < ALC_NP * ALC_L; ++j) {{
-      uint64_t k = (uint64_t)j / ALC_L;
-      uint64_t z = zbase + alc_slot_gamma[j];
-      uint64_t v;
-      alc_bits hi, lo;
-      z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
-      z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
-      z = z ^ (z >> 31);
-      v = z >> 11;
+      alc_zig_lookup(idx, &wi, &ki);
+      /* m < 2^52: OR-ed into the mantissa of 2^52, minus 2^52, it is (double)m exactly;
+         the sign by flipping the sign bit, as the scalar fast path does. */
+      x = ((alc_v)(m | 0x4330000000000000ULL) - 0x1p52) * wi;
+      x = (alc_v)((alc_u)x ^ ((z & 0x100) << 55));
+      x = scale[k] * x;
+      memcpy(out + k * ALC_L, &x, sizeof x);
+      /* Rejected lanes are only noted here (no branch: with 8 lanes one parameter in 9 has
+         one, too often to predict), and finished after the loop. */
+      lanes[k] = (unsigned char)alc_lane_bits((alc_i)(m >= ki));
+      params[k / 64] |= (uint64_t)(lanes[k] != 0) << (k % 64);
+    }} else {{
       /* (double)v for v < 2^53, exactly, as (v >> 32) * 2^32 + (v & (2^32 - 1)). */
-      hi.u = (v >> 32) | 0x4530000000000000ULL;
-      lo.u = (v & 0xFFFFFFFFULL) | 0x4330000000000000ULL;
-      out[j] = scale[k] * (2.0 * (((hi.d - 0x1p84) + (lo.d - 0x1p52)) * ALC_TWO_M53) - 1.0);
+      alc_u v = z >> 11;
+      alc_v hi = (alc_v)((v >> 32) | 0x4530000000000000ULL) - 0x1p84;
+      alc_v lo = (alc_v)((v & 0xFFFFFFFFULL) | 0x4330000000000000ULL) - 0x1p52;
+      x = scale[k] * (2.0 * ((hi + lo) * ALC_TWO_M53) - 1.0);
+      memcpy(out + k * ALC_L, &x, sizeof x);
     }}
   }}
+  if (mode == 0)
+    for (word = 0; word < ALC_NWORDS; ++word)
+      while (params[word]) {{
+        unsigned bits;
+        k = word * 64 + __builtin_ctzll(params[word]);
+        params[word] &= params[word] - 1;
+        for (bits = lanes[k]; bits; bits &= bits - 1) {{
+          uint64_t l = (uint64_t)__builtin_ctz(bits);
+          out[k * ALC_L + l] = scale[k] * alc_rng_normal_slow(key, base + l * ALC_NP + (uint64_t)k);
+        }}
+      }}
 }}
 """
 
