@@ -262,10 +262,10 @@ static inline uint64_t alc_rng_word(uint64_t key, uint64_t slot, uint64_t attemp
   return z ^ (z >> 31);
 }}
 
-static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
-  uint64_t attempt = 0;
+/* Slot `slot` whose first word w (attempt 0) is already known; the rejection loop from there. */
+static double alc_rng_normal_rest(uint64_t key, uint64_t slot, uint64_t w) {{
+  uint64_t attempt = 1;
   for (;;) {{
-    uint64_t w = alc_rng_word(key, slot, attempt++);
     int idx = (int)(w & 0xFF);
     int negative = (int)((w >> 8) & 1);
     uint64_t m = w >> 12;
@@ -287,7 +287,12 @@ static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
       if (alc_zig_fi[idx] + u * (alc_zig_fi[idx - 1] - alc_zig_fi[idx]) < exp(-0.5 * x * x))
         return negative ? -x : x;
     }}
+    w = alc_rng_word(key, slot, attempt++);
   }}
+}}
+
+static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
+  return alc_rng_normal_rest(key, slot, alc_rng_word(key, slot, 0));
 }}
 
 static inline double alc_rng_normal(uint64_t key, uint64_t slot) {{

@@ -36,11 +36,12 @@ in explicit lane vectors (the same loop left to the compiler's vectoriser ran
 the draws at about a third of the speed): SplitMix64 words, the ziggurat's two
 table look-ups (hardware gathers on AVX2 and AVX-512) and its first-word
 acceptance for all lanes at once. Rejected slots (1.5 %) are only noted in the
-vector pass, as a lane mask per parameter and a bitmap of parameters, and are
-finished after it by the scalar routine, so the numbers are the same as the
-scalar stream. Finishing them inside the vector pass, behind a branch per
-parameter (taken for one parameter in nine with eight lanes, so poorly
-predicted), cost more than all the other draws together.
+vector pass, appended branch-free to a list (one AVX-512 compress, or a store
+per lane), and are finished after it by the scalar routine, starting from the
+first word already drawn, so the numbers are the same as the scalar stream.
+Finishing them inside the vector pass, behind a branch per parameter (taken
+for one parameter in nine with eight lanes, so poorly predicted), cost more
+than all the other draws together.
 
 :func:`lane_program` returns ``None`` for functions it cannot write (MX
 functions that do not expand, operations outside :data:`UNARY` /
@@ -272,27 +273,28 @@ static inline void alc_zig_lookup(alc_u idx, alc_v* restrict w, alc_u* restrict 
   ALC_LANE {{ (*w)[alc_l] = alc_zig_wi[idx[alc_l]]; (*k)[alc_l] = alc_zig_ki[idx[alc_l]]; }}
 #endif
 }}
-/* Lane l of a comparison result as bit l. */
-static inline unsigned alc_lane_bits(alc_i m) {{
-#if ALC_L == 8 && defined(__AVX512DQ__)
-  return (unsigned)_mm512_movepi64_mask((__m512i)m);
-#elif ALC_L == 4 && defined(__AVX2__)
-  return (unsigned)_mm256_movemask_pd((__m256d)m);
+/* Append the entries j0 + l of the lanes l where m is set to list[n...]; return the new n.
+   Branch-free: with AVX-512 one compress, otherwise every lane's index is written and
+   the count advanced by its flag (list needs ALC_L spare entries). */
+static inline int alc_note_lanes(alc_i m, int j0, int* restrict list, int n) {{
+#if ALC_L == 8 && defined(__AVX512F__) && defined(__AVX512VL__)
+  __mmask8 bits = _mm512_test_epi64_mask((__m512i)m, (__m512i)m);
+  __m256i idx = _mm256_add_epi32(_mm256_set1_epi32(j0), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  _mm256_storeu_si256((__m256i*)(list + n), _mm256_maskz_compress_epi32(bits, idx));
+  return n + __builtin_popcount((unsigned)bits);
 #else
-  unsigned bits = 0;
   int alc_l;
-  ALC_LANE bits |= (unsigned)(m[alc_l] & 1) << alc_l;
-  return bits;
+  ALC_LANE {{ list[n] = j0 + alc_l; n += (int)(m[alc_l] & 1); }}
+  return n;
 #endif
 }}
-#define ALC_NWORDS ((ALC_NP + 63) / 64)
 static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double* restrict scale,
                              double* restrict out) {{
   /* key + (base + l·n + k)·γ = (key + base·γ) + (l·n + k)·γ: one table add per word. */
   uint64_t zbase = key + base * 0x9E3779B97F4A7C15ULL;
-  unsigned char lanes[ALC_NP];
-  uint64_t params[ALC_NWORDS] = {{0}};
-  int k, word;
+  int list[ALC_NP * ALC_L + ALC_L];
+  uint64_t words[ALC_NP * ALC_L] __attribute__((aligned(64)));
+  int k, n = 0;
   for (k = 0; k < ALC_NP; ++k) {{
     alc_u z, idx, m, ki;
     alc_v x, wi;
@@ -308,10 +310,10 @@ static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double
       x = (alc_v)((alc_u)x ^ ((z & 0x100) << 55));
       x = scale[k] * x;
       memcpy(out + k * ALC_L, &x, sizeof x);
-      /* Rejected lanes are only noted here (no branch: with 8 lanes one parameter in 9 has
-         one, too often to predict), and finished after the loop. */
-      lanes[k] = (unsigned char)alc_lane_bits((alc_i)(m >= ki));
-      params[k / 64] |= (uint64_t)(lanes[k] != 0) << (k % 64);
+      /* Rejected lanes are only noted here (a branch would be taken for one parameter in
+         nine with eight lanes, too often to predict), and finished after the loop. */
+      n = alc_note_lanes((alc_i)(m >= ki), k * ALC_L, list, n);
+      memcpy(words + k * ALC_L, &z, sizeof z);
     }} else {{
       /* (double)v for v < 2^53, exactly, as (v >> 32) * 2^32 + (v & (2^32 - 1)). */
       alc_u v = z >> 11;
@@ -321,17 +323,11 @@ static inline void alc_draws(int mode, uint64_t key, uint64_t base, const double
       memcpy(out + k * ALC_L, &x, sizeof x);
     }}
   }}
-  if (mode == 0)
-    for (word = 0; word < ALC_NWORDS; ++word)
-      while (params[word]) {{
-        unsigned bits;
-        k = word * 64 + __builtin_ctzll(params[word]);
-        params[word] &= params[word] - 1;
-        for (bits = lanes[k]; bits; bits &= bits - 1) {{
-          uint64_t l = (uint64_t)__builtin_ctz(bits);
-          out[k * ALC_L + l] = scale[k] * alc_rng_normal_slow(key, base + l * ALC_NP + (uint64_t)k);
-        }}
-      }}
+  for (k = 0; k < n; ++k) {{
+    int j = list[k];
+    uint64_t p = (uint64_t)(j / ALC_L), l = (uint64_t)(j % ALC_L);
+    out[j] = scale[p] * alc_rng_normal_rest(key, base + l * ALC_NP + p, words[j]);
+  }}
 }}
 """
 
