@@ -18,7 +18,7 @@ exactly the same numbers:
   size, the thread count or the order of evaluation.
 * **Normal.** A 256-layer Marsaglia–Tsang ziggurat (the layout of numpy's
   ``random_standard_normal``): of a word ``w``, bits 0–7 pick the layer, bit 8
-  is the sign and bits 12–63 (52 bits) the abscissa. About 99 % of slots finish on
+  is the sign and bits 12–63 (52 bits) the abscissa. About 98.5 % of slots finish on
   their first word; the wedge and tail tests consume further attempts of the
   same slot, with uniforms ``(w >> 11) · 2⁻⁵³`` (wedge) and
   ``((w >> 11) + 1) · 2⁻⁵³`` (tail, never 0 so its logarithm is finite).
