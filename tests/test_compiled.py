@@ -309,6 +309,36 @@ def test_normal_stream_is_standard_normal():
     assert abs(np.mean(z > 0) - 0.5) < 5 * np.sqrt(0.25 / n)
 
 
+@needs_cc
+def test_kernel_normals_moments_ks_and_tail_shape(cache):
+    # 1.2·10⁷ draws of the compiled stream (what sample() uses: tested bit for bit against
+    # draw() elsewhere): moments within 5 standard errors, KS on 10⁶, and the shape of the
+    # ziggurat's tail branch (|z| > R ≈ 3.65: ~3100 draws, a few beyond 5σ) against the
+    # normal tail by KS, since frequencies near ±6σ (2·10⁻⁹) cannot be counted here. A tail
+    # branch with its exponential rate off by 30 % fails the KS with p ≈ 1e-27.
+    kernel = MonteCarloKernel(linear3(), cache_dir=cache)
+    z = kernel.draw(np.ones(6), seed=99, stop=2_000_000).ravel()
+    n = z.size
+    mean, var = z.mean(), z.var()
+    skew = np.mean(z**3) / var**1.5
+    kurt = np.mean(z**4) / var**2 - 3.0
+    assert abs(mean) < 5 * np.sqrt(1 / n)
+    assert abs(var - 1.0) < 5 * np.sqrt(2 / n)
+    assert abs(skew) < 5 * np.sqrt(6 / n)
+    assert abs(kurt) < 5 * np.sqrt(24 / n)
+    assert stats.kstest(z[:1_000_000], "norm").pvalue > 1e-4
+    r = rng.ZIGGURAT_R
+    tail = np.abs(z[np.abs(z) > r])
+    p_tail = 2 * stats.norm.sf(r)
+    assert abs(tail.size - n * p_tail) < 5 * np.sqrt(n * p_tail)
+    assert stats.kstest(tail, lambda t: 1.0 - stats.norm.sf(t) / stats.norm.sf(r)).pvalue > 1e-4
+    for threshold in (4.0, 4.5, 5.0):
+        p = 2 * stats.norm.sf(threshold)
+        hits = np.count_nonzero(np.abs(z) > threshold)
+        assert abs(hits - n * p) < 5 * np.sqrt(n * p) + 1
+    assert np.abs(z).max() < 7.0  # P(any |z| > 7 in 1.2·10⁷) ≈ 3·10⁻⁵
+
+
 def test_uniform_stream_is_uniform():
     u = rng.symmetric_uniforms(rng.stream_key(7), 123, 400_000)
     assert u.min() >= -1.0 and u.max() < 1.0
