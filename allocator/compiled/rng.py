@@ -18,7 +18,7 @@ exactly the same numbers:
   size, the thread count or the order of evaluation.
 * **Normal.** A 256-layer Marsaglia–Tsang ziggurat (the layout of numpy's
   ``random_standard_normal``): of a word ``w``, bits 0–7 pick the layer, bit 8
-  is the sign and bits 12–63 (52 bits) the abscissa. About 99 % of slots finish on
+  is the sign and bits 12–63 (52 bits) the abscissa. About 98.5 % of slots finish on
   their first word; the wedge and tail tests consume further attempts of the
   same slot, with uniforms ``(w >> 11) · 2⁻⁵³`` (wedge) and
   ``((w >> 11) + 1) · 2⁻⁵³`` (tail, never 0 so its logarithm is finite).
@@ -262,10 +262,10 @@ static inline uint64_t alc_rng_word(uint64_t key, uint64_t slot, uint64_t attemp
   return z ^ (z >> 31);
 }}
 
-static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
-  uint64_t attempt = 0;
+/* Slot `slot` whose first word w (attempt 0) is already known; the rejection loop from there. */
+static double alc_rng_normal_rest(uint64_t key, uint64_t slot, uint64_t w) {{
+  uint64_t attempt = 1;
   for (;;) {{
-    uint64_t w = alc_rng_word(key, slot, attempt++);
     int idx = (int)(w & 0xFF);
     int negative = (int)((w >> 8) & 1);
     uint64_t m = w >> 12;
@@ -287,7 +287,12 @@ static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
       if (alc_zig_fi[idx] + u * (alc_zig_fi[idx - 1] - alc_zig_fi[idx]) < exp(-0.5 * x * x))
         return negative ? -x : x;
     }}
+    w = alc_rng_word(key, slot, attempt++);
   }}
+}}
+
+static double alc_rng_normal_slow(uint64_t key, uint64_t slot) {{
+  return alc_rng_normal_rest(key, slot, alc_rng_word(key, slot, 0));
 }}
 
 static inline double alc_rng_normal(uint64_t key, uint64_t slot) {{
