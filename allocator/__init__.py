@@ -73,6 +73,10 @@ if not any(isinstance(f, _MovedModules) for f in sys.meta_path):
 
 
 def __getattr__(name: str):
+    if name in _STAGE_FUNCTIONS:
+        value = getattr(importlib.import_module(_STAGE_FUNCTIONS[name]), name)
+        globals()[name] = value
+        return value
     if name in _MOVED:
         module = importlib.import_module(_MOVED[name])
         globals()[name] = module
@@ -112,13 +116,19 @@ def _lazy_function(module: str, name: str):
     return call
 
 
-from .allocation.design import allocate  # noqa: E402
 from .errors import AllocatorError, InfeasibleError, ModelError, SolverError, StandardsError  # noqa: E402
 from .kinematics.errormodel import ErrorModel, error_model  # noqa: E402
 from .model import Machine, load_model, machine_from_dict  # noqa: E402
 from .model.tolerances import budget_vector, sigmas, tolerance_bands  # noqa: E402
-from .synthesis import critical_pose, probability  # noqa: E402
-from .synthesis.certificate import certify  # noqa: E402
+
+# The later stages load on first use (``allocator.allocate`` or ``from allocator import
+# allocate``), so that ``import allocator`` and ``allocator check`` stay quick.
+_STAGE_FUNCTIONS = {
+    "allocate": "allocator.allocation.design",
+    "certify": "allocator.synthesis.certificate",
+    "critical_pose": "allocator.synthesis.exact",
+    "probability": "allocator.synthesis.exact",
+}
 
 __all__ = [
     "AllocatorError", "ErrorModel", "InfeasibleError", "Machine", "ModelError", "SolverError", "StandardsError",

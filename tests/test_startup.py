@@ -166,3 +166,25 @@ def test_lazy_function_forwards_arguments() -> None:
     res = minimize(lambda x: (x[0] - 3.0) ** 2, [0.0], method="BFGS")
     assert abs(res.x[0] - 3.0) < 1e-5
     assert minimize.__name__ == "minimize"
+
+
+def test_option_defaults_written_in_the_cli_equal_the_library_constants() -> None:
+    from allocator.cli import common
+    from allocator.report import study
+    from allocator.synthesis import exact, importance
+
+    assert common.DEFAULT_RADIUS == exact.DEFAULT_RADIUS == study.DEFAULT_RADIUS
+    assert common.DEFAULT_TARGET == study.DEFAULT_TARGET
+    assert common.DEFAULT_MARGIN == importance.DEFAULT_MARGIN
+
+
+def test_every_lazily_exported_name_resolves_to_its_module() -> None:
+    import allocator
+    from allocator import allocation
+
+    for name in allocation.__all__:
+        value = getattr(allocation, name)
+        assert value.__module__.startswith("allocator.allocation."), name
+    for name in ("allocate", "certify", "critical_pose", "probability"):
+        assert callable(getattr(allocator, name)), name
+    assert set(allocation.__all__) <= set(dir(allocation))

@@ -10,26 +10,34 @@
   ``Spotts``, ``Exponential``, ``cost_model_from_dict``.
 """
 
-from allocator.allocation.bruteforce import all_optima, brute_force
-from allocator.allocation.costs import (
-    CostModel,
-    CostTable,
-    Exponential,
-    Reciprocal,
-    ReciprocalPower,
-    Spotts,
-    cost_model_from_dict,
-)
-from allocator.allocation.exact import solve
-from allocator.allocation.pareto import (
-    BudgetResult,
-    ParetoPoint,
-    best_probability_within_budget,
-    pareto_front,
-)
-from allocator.allocation.problem import AllocationProblem
-from allocator.allocation.relaxation import RelaxationResult, relax
-from allocator.allocation.result import AllocationResult
+import importlib
+
+# Names load with their module on first use: the model loader needs only the cost models,
+# and `allocator check` should not pay for the searches, the relaxation and cvxpy.
+_WHERE = {
+    "all_optima": "bruteforce", "brute_force": "bruteforce",
+    "CostModel": "costs", "CostTable": "costs", "Exponential": "costs", "Reciprocal": "costs",
+    "ReciprocalPower": "costs", "Spotts": "costs", "cost_model_from_dict": "costs",
+    "solve": "exact",
+    "BudgetResult": "pareto", "ParetoPoint": "pareto", "best_probability_within_budget": "pareto",
+    "pareto_front": "pareto",
+    "AllocationProblem": "problem",
+    "RelaxationResult": "relaxation", "relax": "relaxation",
+    "AllocationResult": "result",
+}
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))
+
 
 __all__ = [
     "AllocationProblem",

@@ -8,21 +8,27 @@ from pathlib import Path
 
 import numpy as np
 
-from allocator.allocation import design
-from allocator.report import figures_allocation
-from allocator import synthesis
-from ..allocation import best_probability_within_budget, pareto_front
+from allocator import _lazy_function, _lazy_module
 from ..errors import AllocatorError
-from allocator.synthesis import orientation
 from .parser import parse_float, parse_int
 from .common import (
+    DEFAULT_RADIUS,
     add_angle_limit, add_grid, add_model, add_scheduler, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
 )
+
+# The searches, figures and synthesis load on first use, so that the parser (built for
+# every command, `allocator check` included) stays light.
+design = _lazy_module("allocator.allocation.design")
+figures_allocation = _lazy_module("allocator.report.figures_allocation")
+synthesis = _lazy_module("allocator.synthesis")
+orientation = _lazy_module("allocator.synthesis.orientation")
+best_probability_within_budget = _lazy_function("allocator.allocation", "best_probability_within_budget")
+pareto_front = _lazy_function("allocator.allocation", "pareto_front")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     add_model(p)
-    p.add_argument("--radius", type=float, default=synthesis.DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
+    p.add_argument("--radius", type=float, default=DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
     p.add_argument("--station", action="append", metavar="N",
                    help="constrain this station (repeatable; default: the critical station of --reference)")
     p.add_argument("--pose", action="append", metavar="V=VAL,...",

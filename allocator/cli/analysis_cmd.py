@@ -5,11 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..report.sections import orientation_analysis, pose_analysis, sensitivity_analysis, workspace_analysis
-from allocator.analysis import workspace
+from allocator import _lazy_function, _lazy_module
+
 from .common import (
     add_grid, add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_grid, parse_pose,
 )
+
+workspace = _lazy_module("allocator.analysis.workspace")
+orientation_analysis = _lazy_function("allocator.report.sections", "orientation_analysis")
+pose_analysis = _lazy_function("allocator.report.sections", "pose_analysis")
+sensitivity_analysis = _lazy_function("allocator.report.sections", "sensitivity_analysis")
+workspace_analysis = _lazy_function("allocator.report.sections", "workspace_analysis")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

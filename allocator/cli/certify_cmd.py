@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from allocator import synthesis
-from allocator.synthesis.certificate import certify
+from allocator import _lazy_function
 from ..errors import AllocatorError
-from .common import add_model, add_output, add_scheme, emit, grades_from_args, load
+from .common import DEFAULT_RADIUS, add_model, add_output, add_scheme, emit, grades_from_args, load
+
+certify = _lazy_function("allocator.synthesis.certificate", "certify")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_model(p)
     add_scheme(p)
-    p.add_argument("--radius", type=float, default=synthesis.DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
+    p.add_argument("--radius", type=float, default=DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
     p.add_argument("--target", type=float, default=0.667, help="probability to certify (default 0.667)")
     p.add_argument("--station", action="append", metavar="N", help="station to cover (repeatable; default: all)")
     p.add_argument("--gap", type=float, default=1e-3,

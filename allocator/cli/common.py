@@ -15,6 +15,15 @@ from allocator.report.io import StagedFolder, to_json, write_json
 from ..model import Machine, load_model
 from .parser import parse_float, parse_int
 
+# Option defaults, written here so that building the parser imports no library stage
+# (tests/test_startup.py checks that they equal the library's own constants).
+DEFAULT_RADIUS = 0.05
+"""mm: ``allocator.synthesis.exact.DEFAULT_RADIUS``."""
+DEFAULT_TARGET = 0.667
+"""``allocator.report.study.DEFAULT_TARGET``."""
+DEFAULT_MARGIN = 0.02
+"""``allocator.synthesis.importance.DEFAULT_MARGIN``."""
+
 
 class UsageError(AllocatorError):
     """A command-line value that cannot be parsed."""

@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..report.study import DEFAULT_RADIUS, DEFAULT_TARGET, study
-from .common import add_model
+from allocator import _lazy_function
+
+from .common import DEFAULT_RADIUS, DEFAULT_TARGET, add_model
+
+study = _lazy_function("allocator.report.study", "study")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

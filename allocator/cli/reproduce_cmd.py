@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..report.reproduce import reproduce
+from allocator import _lazy_function
+
+reproduce = _lazy_function("allocator.report.reproduce", "reproduce")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

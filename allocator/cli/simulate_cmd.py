@@ -5,15 +5,19 @@ from __future__ import annotations
 import argparse
 import sys
 
-from allocator.synthesis import montecarlo
-from allocator import synthesis
+from allocator import _lazy_module
 from ..errors import AllocatorError
 from allocator.model.tolerances import variances
-from allocator.synthesis import importance, orientation
 from .common import (
+    DEFAULT_MARGIN, DEFAULT_RADIUS,
     add_angle_limit, add_grid, add_scheduler, add_model, add_output, add_scheme, add_station_pose, angle_limit_from_args, emit,
     grades_from_args, load, parse_grid, parse_pose,
 )
+
+montecarlo = _lazy_module("allocator.synthesis.montecarlo")
+synthesis = _lazy_module("allocator.synthesis")
+importance = _lazy_module("allocator.synthesis.importance")
+orientation = _lazy_module("allocator.synthesis.orientation")
 
 METHODS = ("exact", "mc", "paper", "qmc", "is", "all")
 
@@ -31,13 +35,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_scheme(p)
     add_station_pose(p)
     add_grid(p, "starting design of the critical-pose search (without --pose)")
-    p.add_argument("--radius", type=float, default=synthesis.DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
+    p.add_argument("--radius", type=float, default=DEFAULT_RADIUS, help="limit on e_v, mm (default 0.05)")
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples (default 10^6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--method", choices=METHODS, default="exact",
                    help="exact | mc | paper (827 x 9) | qmc | is (importance sampling of rare failures "
                    "P(e_v > r)) | all (mc, paper, qmc)")
-    p.add_argument("--margin", type=float, default=importance.DEFAULT_MARGIN,
+    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN,
                    help="--method is: truncation margin below the first-order failure radius (default 0.02)")
     add_scheduler(p, "--method mc: sample chunks as tasks")
     p.add_argument("--distribution", choices=("model", "normal", "uniform"), default="model",
