@@ -210,3 +210,29 @@ def test_chunks_of_a_correlated_shaped_model_equal_the_single_process_count(tmp_
     plain = montecarlo.simulate(machine, "standard", station=1, pose=POSE, radius=0.04, samples=samples, seed=5,
                                 distribution="normal")
     assert plain.hits != ref.hits
+
+
+def test_certificate_on_the_cluster_equals_the_in_process_station_tasks(vmc, dask_client) -> None:
+    # One task per station: the cluster's per-station rows equal the in-process run of the
+    # same tasks, and the joined bound brackets the single-heap certificate's.
+    shoe = allocator.load_model("shoe_last")
+    kw = dict(radius=0.05, target=0.6, gap=1e-2, progress=False)
+    local, info_l = distributed.certify_stations(shoe, "primary", **kw)
+    remote, info_r = distributed.certify_stations(shoe, "primary", client=dask_client, **kw)
+    assert info_l["tasks"] == info_r["tasks"] == 6 and info_r["workers"] == 2
+    assert remote.per_station == local.per_station
+    assert (remote.status, remote.lower_bound, remote.worst_probability) == (
+        local.status, local.lower_bound, local.worst_probability)
+    heap = allocator.certify(shoe, "primary", radius=0.05, target=0.6, gap=1e-2)
+    assert remote.lower_bound <= heap.worst_probability and heap.lower_bound <= remote.worst_probability
+    assert remote.certified and remote.lower_bound >= 0.6
+    # A refuted station refutes the whole machine.
+    bad, _ = distributed.certify_stations(vmc, "standard", radius=0.01, target=0.99, gap=1e-2, progress=False)
+    assert bad.status == "refuted" and bad.worst_probability < 0.99
+
+
+def test_certify_cli_with_a_scheduler_names_its_tasks(capsys) -> None:
+    code = main(["certify", "vmc_3axis", "--scheme", "standard", "--target", "0.9", "--scheduler", "local", "--json"])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["certified"] and data["cluster"]["tasks"] == 1 and data["lower_bound"] >= 0.9

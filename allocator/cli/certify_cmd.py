@@ -6,7 +6,7 @@ import argparse
 
 from allocator import _lazy_function
 from ..errors import AllocatorError
-from .common import DEFAULT_RADIUS, add_model, add_output, add_scheme, emit, grades_from_args, load
+from .common import DEFAULT_RADIUS, add_model, add_scheduler, add_output, add_scheme, emit, grades_from_args, load
 
 certify = _lazy_function("allocator.synthesis.certificate", "certify")
 
@@ -30,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gap", type=float, default=1e-3,
                    help="stop when the bound is within this of the smallest P found (absolute; default 1e-3)")
     p.add_argument("--max-boxes", type=int, default=200_000, help="budget of boxes (default 200000)")
+    add_scheduler(p, "one station per task")
     add_output(p)
     p.set_defaults(func=run)
 
@@ -39,8 +40,17 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.target <= 1:
         raise AllocatorError(f"--target: found {args.target}; allowed: a probability in [0, 1]")
     grades = grades_from_args(machine, args)
-    cert = certify(machine, grades, radius=args.radius, target=args.target, stations=args.station, gap=args.gap,
-                   max_boxes=args.max_boxes)
+    if args.scheduler is None:
+        cert = certify(machine, grades, radius=args.radius, target=args.target, stations=args.station, gap=args.gap,
+                       max_boxes=args.max_boxes)
+        cluster = None
+    else:
+        from allocator import distributed
+
+        with distributed.connect(args.scheduler) as client:
+            cert, cluster = distributed.certify_stations(machine, grades, radius=args.radius, target=args.target,
+                                                         stations=args.station, gap=args.gap,
+                                                         max_boxes=args.max_boxes, client=client)
     pose = ", ".join(f"{k}={v:.6g}" for k, v in cert.worst_pose.items())
     head = {
         "certified": f"certified: P(e_v <= {args.radius:g} mm) >= {cert.lower_bound:.6f} >= target {args.target:g} "
@@ -59,5 +69,8 @@ def run(args: argparse.Namespace) -> int:
     for name, row in cert.per_station.items():
         lines.append(f"  station {name:12s} bound {row['lower_bound']:.6f}  smallest P {row['worst_probability']:.6f}"
                      f"  {row['boxes']} boxes")
-    emit(args, cert.to_dict(), "\n".join(lines), "certify")
+    if cluster is not None:
+        lines.append(f"  {cluster['tasks']} station tasks on {cluster['scheduler']} ({cluster['workers']} workers), "
+                     f"{cluster['wall_s']:.2f} s")
+    emit(args, cert.to_dict() | ({} if cluster is None else {"cluster": cluster}), "\n".join(lines), "certify")
     return 0

@@ -14,6 +14,6 @@ runs in-process and says so once.
 """
 
 from allocator.distributed.cluster import connect, dask_available, run_tasks
-from allocator.distributed.tasks import MachineSpec, pareto_front, simulate_mc
+from allocator.distributed.tasks import MachineSpec, certify_stations, pareto_front, simulate_mc
 
-__all__ = ["MachineSpec", "connect", "dask_available", "pareto_front", "run_tasks", "simulate_mc"]
+__all__ = ["MachineSpec", "certify_stations", "connect", "dask_available", "pareto_front", "run_tasks", "simulate_mc"]

@@ -243,3 +243,66 @@ def pareto_front(
     cons = [(str(s), {k: float(v) for k, v in p.items()}) for s, p in constraints]
     calls = [(spec, cons, t, float(radius), angle_limit, solver, float(time_limit)) for t in ts]
     return run_tasks(client, pareto_target, calls, label="pareto targets", progress=progress)
+
+
+def certify_station(spec: MachineSpec, grades: Mapping[str, int], station: str, radius: float, target: float,
+                    gap: float, max_boxes: int) -> dict:
+    """One station's workspace certificate (:func:`allocator.synthesis.certificate.certify`): one task."""
+    from allocator.synthesis.certificate import certify
+
+    return certify(spec.machine(), dict(grades), radius=radius, target=target, stations=[station], gap=gap,
+                   max_boxes=max_boxes).to_dict()
+
+
+def certify_stations(
+    machine: Machine,
+    grades: str | Mapping[str, int],
+    *,
+    radius: float,
+    target: float,
+    stations: Sequence[str | int] | None = None,
+    gap: float = 1e-3,
+    max_boxes: int = 200_000,
+    client: Any = None,
+    progress: bool = True,
+):
+    """The workspace certificate with one task per station, joined into one certificate.
+
+    Each station runs its own branch and bound (its own ``gap`` and ``max_boxes``), so the
+    boxes differ from the single-heap :func:`~allocator.synthesis.certificate.certify`;
+    the joined bound is still proven: every pose of every station has ``P ≥ min_i
+    lower_bound_i``, and the smallest P found is the least of the stations'.
+
+    Returns
+    -------
+    (Certificate, dict)
+        The joined certificate and the run's figures: tasks, workers, wall time.
+    """
+    from allocator.distributed.cluster import run_tasks
+    from allocator.model.tolerances import resolve_grades
+    from allocator.synthesis.certificate import Certificate
+
+    start = time.perf_counter()
+    assignment = resolve_grades(machine, grades)
+    names = [machine.station(s).name for s in (stations if stations is not None else machine.stations)]
+    if not names:
+        raise AllocatorError("certify: stations = []; allowed: at least one station")
+    spec = MachineSpec.of(machine)
+    calls = [(spec, dict(assignment), name, float(radius), float(target), float(gap), int(max_boxes))
+             for name in names]
+    parts = run_tasks(client, certify_station, calls, label="certificate stations", progress=progress)
+    low = min(parts, key=lambda c: c["lower_bound"])
+    worst = min(parts, key=lambda c: c["worst_probability"])
+    statuses = {c["status"] for c in parts}
+    status = "refuted" if "refuted" in statuses else "certified" if statuses == {"certified"} else "undecided"
+    cert = Certificate(
+        certified=status == "certified", status=status, lower_bound=float(low["lower_bound"]),
+        worst_station=worst["worst_station"], worst_pose=dict(worst["worst_pose"]),
+        worst_probability=float(worst["worst_probability"]), boxes=int(sum(c["boxes"] for c in parts)),
+        gap=float(worst["worst_probability"] - low["lower_bound"]), gap_requested=float(gap), target=float(target),
+        radius=float(radius), grades=dict(assignment), seconds=time.perf_counter() - start,
+        per_station={name: c["per_station"][name] for name, c in zip(names, parts)},
+    )
+    info = {"scheduler": _where(client), "workers": _workers(client), "tasks": len(calls),
+            "wall_s": cert.seconds}
+    return cert, info
