@@ -33,12 +33,7 @@ P_FAILS = [1e-3, 1e-5, 1e-7, 1e-9]
 MACHINES = ["shoe_last", "vmc_3axis", "five_axis"]
 
 
-def _radius_for(cov: np.ndarray, p_fail: float) -> float:
-    lo, hi = 0.0, 20.0 * float(np.sqrt(np.trace(cov)))
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
-    return 0.5 * (lo + hi)
+_radius_for = importance.radius_for_failure
 
 
 def readme_block(record: dict) -> str:

@@ -128,6 +128,15 @@ def test_report_on_a_machine_with_costs(tmp_path: Path, capsys) -> None:
         assert row["ci"][0] <= row["monte_carlo"] <= row["ci"][1]
         assert f"| {label} | {exact:.4f} | {row['monte_carlo']:.4f} " in report
     assert "What the Gaussian assumption costs" in report
+    # Rare failures: the radius of each row gives the exact first-order tail its level,
+    # and importance sampling's interval holds its estimate (independent normal errors here).
+    rare = shapes["rare_failures"]
+    # (1 − P near 1 is exact to ~1e-14 absolute, hence the relative tolerance at 1e-9.)
+    assert [r["p_fail_first_order"] for r in rare["rows"]] == pytest.approx([1e-3, 1e-6, 1e-9], rel=1e-4)
+    for r in rare["rows"]:
+        assert r["ci_fail"][0] <= r["p_fail"] <= r["ci_fail"][1] and r["ess"] > 100
+        assert 0.5 < r["p_fail"] / r["p_fail_first_order"] < 2.0
+        assert f"| {r['radius']:.4f} | {r['p_fail_first_order']:.3e} | {r['p_fail']:.3e} " in report
 
 
 def test_report_without_cost_models_says_why_in_one_line(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from ..model.loader import display_source
 from ..model.machine import Machine
 from . import paper
 from .sections import (distribution_comparison, distribution_markdown, grade_cost_table, machine_yield_section,
+                       rare_failure_markdown, rare_failures,
                        orientation_analysis, sensitivity_analysis, workspace_analysis)
 
 SCHEMES = ("primary", "way1", "way2", "way2_with_way1")
@@ -315,6 +316,8 @@ def _run(machine: Machine, out: Path, *, radius: float, target: float, seed: int
     shapes = (distribution_comparison(machine, best.grades, station=best.critical.station, pose=best.critical.pose,
                                       radius=radius, samples=min(mc_samples, 200_000), seed=seed).data
               if mc_samples else None)
+    rare = (rare_failures(machine, best.grades, station=best.critical.station, pose=best.critical.pose, seed=seed)
+            if mc_samples else None)
     problem = design.build_problem(machine, best.constraints, target=target, radius=radius)
     targets = list(np.round(np.linspace(0.55, 0.85, 13), 4))
     say(f"Pareto front, {len(targets)} targets")
@@ -327,6 +330,7 @@ def _run(machine: Machine, out: Path, *, radius: float, target: float, seed: int
         "paper_setting": best.to_dict(), "robust_all_stations": robust.to_dict(),
         "robust_machine_yield": yield_mc, "machine_yield": yield_sec.data, "machine_yield_text": yield_sec.text,
         "pareto": [p.to_dict() for p in front], "schemes": scheme_points, "distributions": shapes,
+        "rare_failures": rare,
     }
     log(f"  optimum {_grades(best.grades)}: cost {best.cost:.1f}, P {best.probability:.4f}"
         f" ({'proven optimal' if best.optimal else 'not proven optimal'})")
@@ -494,6 +498,9 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         *((["### What the Gaussian assumption costs (the optimum's grades)", "",
             *distribution_markdown(results["allocation"]["distributions"]), ""])
           if results["allocation"].get("distributions") else []),
+        *((["### Rare failures: importance sampling against the exact first order (the optimum's grades)", "",
+            *rare_failure_markdown(results["allocation"]["rare_failures"]), ""])
+          if results["allocation"].get("rare_failures") else []),
         f"![Pareto]({f['pareto']})",
         "",
         "The Pareto figure: the least cost for each probability target (staircase), the named schemes, the target "

@@ -327,6 +327,57 @@ def distribution_markdown(data: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def rare_failures(
+    machine: Machine,
+    grades: str | Mapping[str, int],
+    *,
+    station: str,
+    pose: Mapping[str, float],
+    p_fails: Sequence[float] = (1e-3, 1e-6, 1e-9),
+    samples: int = 20_000,
+    seed: int = 0,
+) -> dict[str, Any] | None:
+    """Importance sampling on the nonlinear chain against the exact first-order failure probability.
+
+    For each level the radius is set so that the first-order ``P(e_v > r)`` takes it; None
+    when the model's errors are correlated or not normal (the estimator needs independent
+    normal errors).
+    """
+    from allocator.model.tolerances import resolve_grades
+    from allocator.synthesis import exact, importance
+    from allocator.synthesis.montecarlo import transform_for
+
+    assignment = resolve_grades(machine, grades)
+    if transform_for(machine, assignment, error_model(machine, station).parameters, "model") is not None:
+        return None
+    cov = exact.covariance(machine, assignment, station=station, pose=pose)
+    rows = []
+    for p in p_fails:
+        r = importance.radius_for_failure(cov, p)
+        est = importance.simulate(machine, assignment, station=station, pose=pose, radius=r, samples=samples,
+                                  seed=seed)
+        rows.append({"radius": r, "p_fail_first_order": est.p_fail_first_order, "p_fail": est.p_fail,
+                     "ci_fail": list(est.ci_fail), "ess": est.ess, "samples": est.samples})
+    return {"station": station, "pose": dict(pose), "seed": seed, "samples": samples, "rows": rows}
+
+
+def rare_failure_markdown(data: Mapping[str, Any]) -> list[str]:
+    """The report's lines for :func:`rare_failures` data."""
+    lines = [
+        f"Rare failures at station {data['station']}, {_fmt_pose(data['pose'])}: for each level the radius is set "
+        f"so that the exact first-order P(e_v > r) takes it, and importance sampling on the nonlinear chain "
+        f"({data['samples']:,d} samples, seed {data['seed']}) estimates the same tail; plain Monte Carlo would need "
+        f"about 400 / P_fail samples for ±10 % at 95 %.",
+        "",
+        "| r (mm) | exact first-order P(e_v > r) | importance sampling [95 % CI] | effective samples |",
+        "|---|---|---|---|",
+    ]
+    for r in data["rows"]:
+        lines.append(f"| {r['radius']:.4f} | {r['p_fail_first_order']:.3e} | {r['p_fail']:.3e} "
+                     f"[{r['ci_fail'][0]:.3e}, {r['ci_fail'][1]:.3e}] | {r['ess']:,.0f} |")
+    return lines
+
+
 YIELD_SENTENCE = (
     "A buyer of the machine should look at the machine yield: one machine carries one draw of "
     "the errors, and it is accepted only if every station is within r at once. A buyer of its "

@@ -23,6 +23,7 @@ from allocator.model.machine import Machine
 from allocator.report.figures_allocation import pareto_figure
 from allocator.report.io import StagedFolder, write_json, write_text
 from allocator.report.sections import (distribution_comparison, distribution_markdown, grade_cost_table,
+                                       rare_failure_markdown, rare_failures,
                                        orientation_analysis, sensitivity_analysis, workspace_analysis)
 from allocator.synthesis import montecarlo
 
@@ -153,6 +154,10 @@ def study(
             shapes = distribution_comparison(machine, name, station=crit["station"], pose=crit["pose"],
                                              radius=radius, samples=min(mc_samples, 200_000), seed=seed).data
             shapes["scheme"] = name
+            rare = rare_failures(machine, name, station=crit["station"], pose=crit["pose"], seed=seed)
+            if rare is not None:
+                rare["scheme"] = name
+            shapes["rare_failures"] = rare
         log("least-cost allocation ...")
         say("least-cost allocation")
         allocation, alloc_figs = _allocation(machine, fig_dir, target=target, radius=radius, seed=seed,
@@ -237,6 +242,9 @@ def render(machine: Machine, results: dict[str, Any]) -> str:
     if results.get("distributions"):
         lines += ["", f"### What the Gaussian assumption costs (scheme {results['distributions']['scheme']})", "",
                   *distribution_markdown(results["distributions"])]
+        if results["distributions"].get("rare_failures"):
+            lines += ["", f"### Rare failures (scheme {results['distributions']['scheme']})", "",
+                      *rare_failure_markdown(results["distributions"]["rare_failures"])]
     lines += ["", "## 5. Least-cost grades", ""]
     alloc = results["allocation"]
     if "skipped" in alloc:

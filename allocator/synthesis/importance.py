@@ -60,7 +60,7 @@ from allocator.synthesis.montecarlo import transform_for
 
 stats = _lazy_module("scipy.stats")
 
-__all__ = ["ImportanceEstimate", "failure_probability", "simulate", "CHUNK", "DEFAULT_MARGIN", "DEFAULT_SAMPLES"]
+__all__ = ["ImportanceEstimate", "failure_probability", "radius_for_failure", "simulate", "CHUNK", "DEFAULT_MARGIN", "DEFAULT_SAMPLES"]
 
 CHUNK = 1 << 15
 """Samples per chunk; chunk ``c`` draws from child ``c`` of the seed (defines the numbers)."""
@@ -331,3 +331,18 @@ def simulate(
     est.chain = chain
     est.elapsed_s = time.perf_counter() - start
     return est
+
+
+def radius_for_failure(cov: np.ndarray, p_fail: float) -> float:
+    """The radius r at which the first-order ``P(‖e‖ > r)`` of ``cov`` (3×3, mm²) equals ``p_fail``.
+
+    Bisection on the exact ball probability; used to set up rare-failure comparisons at
+    a chosen first-order level.
+    """
+    if not (isinstance(p_fail, (int, float)) and 0.0 < p_fail < 1.0):
+        raise AllocatorError(f"p_fail: found {p_fail!r}; allowed: a probability strictly between 0 and 1")
+    lo, hi = 0.0, 20.0 * float(np.sqrt(np.trace(cov)))
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
+    return 0.5 * (lo + hi)
