@@ -48,9 +48,10 @@ def _solve_or_none(problem: AllocationProblem, **kw):
 
 
 # "solutions" also cuts the failing points HiGHS passes on its way to each optimum;
-# "lattice" is the branch and bound on the grade lattice (no master, no cut pool).
+# "lattice" is the branch and bound on the grade lattice, "tangent" the LP branch and bound
+# on tangent and hull cuts (no master, no cut pool).
 POOL_METHODS = ("highspy", "solutions")
-METHODS = POOL_METHODS + ("lattice",)
+METHODS = POOL_METHODS + ("lattice", "tangent")
 
 
 def test_proven_optima_equal_brute_force_on_200_instances() -> None:
@@ -77,7 +78,7 @@ def test_proven_optima_equal_brute_force_on_200_instances() -> None:
             if optima is not None:
                 assert result.grades in optima, f"{method} seed {seed}"
             # The search did more than check its first point: cuts, or boxes branched.
-            n_cut[method] += result.nodes > 0 if method == "lattice" else result.cuts["no_good"] > 0
+            n_cut[method] += result.nodes > 0 if method in ("lattice", "tangent") else result.cuts["no_good"] > 0
     assert largest >= 10**6
     assert n_infeasible >= 15
     assert min(n_cut.values()) >= 40, n_cut
@@ -127,7 +128,7 @@ def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     assert stopped >= 1, "the limit must actually stop some searches"
 
 
-@pytest.mark.parametrize("method", ("highspy", "lattice"))
+@pytest.mark.parametrize("method", ("highspy", "lattice", "tangent"))
 def test_new_search_and_cvxpy_route_agree(method: str) -> None:
     both = 0
     for seed in range(40):
@@ -238,7 +239,7 @@ def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFi
 
 
 def test_unknown_method_is_one_clear_error() -> None:
-    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'solutions', 'lattice', 'cvxpy'"):
+    with pytest.raises(SolverError, match="method = 'simplex'; allowed: 'auto', 'highspy', 'solutions', 'lattice', 'tangent', 'cvxpy'"):
         solve(random_problem(1, infeasible_fraction=0.0), method="simplex")
 
 

@@ -321,7 +321,7 @@ def _solve(
                 counts["eigen"] += 1
 
 
-_METHODS = ("auto", "highspy", "solutions", "lattice", "cvxpy")
+_METHODS = ("auto", "highspy", "solutions", "lattice", "tangent", "cvxpy")
 
 
 def _prefer_lattice(problem: AllocationProblem, pool: object | None) -> bool:
@@ -415,7 +415,7 @@ def solve(
 
     if method not in _METHODS:
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in _METHODS)}")
-    use_highspy = method in ("highspy", "solutions", "lattice") or (
+    use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:
         return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
@@ -432,6 +432,10 @@ def solve(
         found = brute_force(problem)
         if found is not None:
             return found
+    if method == "tangent":
+        from allocator.allocation.branching import tangent_search
+
+        return tangent_search(problem, time_limit=time_limit, progress=progress)
     if method == "lattice" or (method == "auto" and _prefer_lattice(problem, pool)):
         from allocator.allocation.lattice import lattice_search
 

@@ -54,7 +54,7 @@ import numpy as np
 from allocator.errors import AllocatorError
 from allocator.prob._checks import finite_array, first_bad, index_text, show, where
 
-__all__ = ["ball_probability", "quadratic_form_cdf"]
+__all__ = ["ball_probability", "ball_probability_gradient", "quadratic_form_cdf"]
 
 # Weideman's optimised cotangent-contour parameters (σ, μ, α, ν).
 _SIGMA, _MU, _ALPHA, _NU = 0.6122, 0.5017, 0.6407, 0.2645
@@ -205,6 +205,75 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
     w2 = np.broadcast_to(w2, (m, w2.shape[1]))
     x1 = np.broadcast_to(xs, (m,))
     return _cdf_checked(w2, x1)
+
+
+def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contour sum and its derivative in every ``u_i``, rows of u (m, k) as in :func:`_contour_sum`.
+
+    ``∂/∂u_i Π_j (1 + u_j z)^(−1/2) = −(z / 2) (1 + u_i z)⁻¹ Π_j (1 + u_j z)^(−1/2)``: the
+    derivative is the Bromwich integral of another transform analytic off the negative real
+    axis, so the same contour and nodes give it with the same kind of error.
+    """
+    zr, zi, cr, ci = _talbot_nodes(_node_count(u.shape[1]))
+    uu = u[:, :, None]
+    a = 1.0 + uu * zr
+    b = uu * zi
+    den = a * a + b * b
+    modulus = (1.0 / np.sqrt(np.sqrt(den))).prod(axis=1)
+    half_arg = 0.5 * np.arctan2(b, a).sum(axis=1)
+    cos, sin = np.cos(half_arg), np.sin(half_arg)
+    # h = c · exp(−i Σ arg / 2); value = Re(h) · modulus, derivative = −½ Re(h q_i) · modulus
+    # with q_i = z / (1 + u_i z).
+    hr = cr * cos + ci * sin
+    hi = ci * cos - cr * sin
+    value = (modulus * hr).sum(axis=1)
+    qr = (zr * a + zi * b) / den
+    qi = (zi * a - zr * b) / den
+    grad = -0.5 * (modulus[:, None, :] * (hr[:, None, :] * qr - hi[:, None, :] * qi)).sum(axis=2)
+    return value, grad
+
+
+def ball_probability_gradient(cov: object, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """``P(‖e‖ ≤ radius)`` and its gradient ``∂P/∂Σ`` for a stack of covariances.
+
+    ``P`` depends on ``Σ`` through its eigenvalues only and is symmetric in them, so its
+    gradient is ``V diag(∂P/∂λ) Vᵀ`` in the eigenbasis ``V`` of ``Σ`` (Lewis 1996, for
+    spectral functions), with ``∂P/∂λ`` from the derivative of the contour integral of
+    :func:`quadratic_form_cdf`. The gradient is negative semi-definite (Anderson).
+
+    Parameters
+    ----------
+    cov
+        Covariances, shape ``(m, d, d)``, symmetric positive semi-definite.
+    radius
+        Ball radius, > 0.
+
+    Returns
+    -------
+    probability : numpy.ndarray
+        ``(m,)``, unclipped (within about 1e-12 of ``[0, 1]``).
+    gradient : numpy.ndarray
+        ``(m, d, d)``, symmetric.
+
+    Raises
+    ------
+    AllocatorError
+        As :func:`ball_probability`.
+    """
+    func = "ball_probability_gradient"
+    s = finite_array("cov", cov, func)
+    if s.ndim != 3 or s.shape[-1] != s.shape[-2] or s.shape[-1] == 0:
+        raise AllocatorError(f"{func}: cov has shape {s.shape}; allowed: (m, d, d) with d >= 1")
+    r = float(_radii(float(radius), s.shape[0], func))
+    _eigenvalues_stack(s, func)  # the same checks as ball_probability
+    lam, vec = np.linalg.eigh(s)
+    lam = np.maximum(lam, 0.0)
+    x = r * r
+    if np.any(2.0 * lam.max(axis=1, initial=0.0) > _U_MAX * x):
+        raise AllocatorError(f"{func}: an eigenvalue exceeds {_U_MAX:g} x radius^2 / 2; allowed: smaller covariances")
+    value, grad_u = _contour_sum_gradient((2.0 / x) * lam)
+    d_lam = (2.0 / x) * grad_u
+    return value, np.einsum("mik,mk,mjk->mij", vec, d_lam, vec)
 
 
 def _radii(radius: object, m: int | None, func: str) -> np.ndarray:

@@ -1,0 +1,368 @@
+"""Exact least-cost allocation by LP branch and bound on tangent and hull cuts.
+
+The relaxation is one HiGHS LP over the grade one-hot vector, kept for the whole search,
+with two families of rows that every passing assignment satisfies:
+
+- tangent cuts (:mod:`allocator.allocation.tangent`): ``log P`` is concave in the
+  log-variances, so its tangent planes bound it from above; a fractional one-hot vector
+  stands for the geometric mean of its grades' variances;
+- hull cuts (:mod:`allocator.allocation.hull`): linear in the variances, i.e. the
+  arithmetic mean; weaker at the boundary (they admit rank-one covariances) but they
+  price a mixture of grades by the mean variance, which the tangent cuts do not.
+
+Together they bound a box of grade ranges from below. New tangent cuts are placed at
+the boundary point between the tightest assignment (deep inside the feasible set) and the
+LP optimum (Kronqvist, Lundell & Westerlund 2016, extended supporting hyperplanes), which
+touches the feasible set and so cuts deeper than the tangent at the LP point.
+
+A node is a box ``lo ≤ g ≤ hi`` (grade indices). It is first reduced with the exact
+probability, as in :mod:`allocator.allocation.lattice` (the box is empty when ``lo``
+fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``), then
+its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
+the box's optimum; one that fails is cut off by its own tangent cut. Otherwise the search
+branches on the fractional component whose grades spread most, at the mean of its LP
+grades. Boxes go best bound first, so at a time limit the smallest open bound is a
+certified lower bound.
+
+Rows that stay slack are dropped from the LP after a while (they remain valid; they are
+only not needed), so that a solve keeps to a few hundred rows.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from allocator.allocation.problem import AllocationProblem
+from allocator.allocation.result import AllocationResult
+from allocator.allocation.tangent import TangentCuts
+
+__all__ = ["tangent_search"]
+
+Progress = Callable[[dict], None]
+
+# Relative margin taken off HiGHS's LP objective (its feasibility tolerances are 1e-7).
+_LP_TOLERANCE = 1e-7
+# Right-hand-side slack of the hull rows, as in the other searches.
+_SLACK = 1e-9
+# A bound within this (relative) of the incumbent closes a box.
+_CLOSE = 1e-9
+# Separation: violations below this (log P) are left; rounds at the root and per box.
+_VIOLATION = 1e-7
+_ROOT_ROUNDS = 200
+_NODE_ROUNDS = 3
+# Points per batched grid when bracketing the boundary on the segment tightest → LP point.
+_LINE_POINTS = 15
+# A tangent row slack for this many consecutive solves is dropped.
+_MAX_IDLE = 40
+_REPORT_EVERY = 0.5
+# Every this many boxes the LP optimum is rounded and repaired into a candidate incumbent.
+_REPAIR_EVERY = 8
+
+
+class _CutLP:
+    """The LP relaxation with hull and tangent rows, re-solved over boxes."""
+
+    def __init__(self, problem: AllocationProblem, incumbent: np.ndarray) -> None:
+        import highspy
+
+        from allocator.allocation import search as _search
+
+        self.hs = highspy
+        self.problem = problem
+        self.n = n = int(problem.offsets[-1])
+        self.cols = np.arange(n, dtype=np.int32)
+        self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
+        self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
+        self.h = h = _search._new_highs()
+        h.addVars(n, np.zeros(n), np.ones(n))
+        h.changeColsCost(n, self.cols, problem.flat_costs.astype(float))
+        J = self.J = problem.n_components
+        h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
+        self.kind: list[str] = []
+        self.idle: list[int] = []
+        self.tangent = TangentCuts(problem)
+        self.added = {"hull": 0, "tangent": 0}
+        self.dropped = 0
+        hull = _search._HullRows(problem)
+        covs = problem.covariances(incumbent)
+        eye = np.eye(3)
+        for i in range(problem.n_constraints):
+            _, vecs = np.linalg.eigh(covs[i])
+            vecs = vecs[:, ::-1]
+            for w, basis in [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]:
+                row = hull.row(i, w, basis)
+                if row is not None:
+                    self._add(row, 1.0 + _SLACK, "hull")
+        self.tight = self.tangent.onehot(problem.tightest())
+        for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
+            self._add(a, b, "tangent")
+        self.solves = 0
+
+    def _add(self, row: np.ndarray, rhs: float, kind: str) -> None:
+        scale = float(np.abs(row).max())
+        if not scale > 0:
+            return
+        row, rhs = row / scale, rhs / scale
+        nz = np.flatnonzero(row)
+        self.h.addRow(-self.hs.kHighsInf, rhs, len(nz), nz.astype(np.int32), row[nz].astype(float))
+        self.kind.append(kind)
+        self.idle.append(0)
+        self.added[kind] += 1
+
+    def _boundary_cuts(self, x: np.ndarray) -> list[tuple[np.ndarray, float]]:
+        """Tangent cuts at the boundary point between the tightest assignment and ``x``."""
+        tc = self.tangent
+        values = tc.log_values(x) - tc.log_target
+        if values.min() >= -_VIOLATION:
+            return []
+        if tc.log_values(self.tight).min() - tc.log_target <= 0:
+            return tc.cuts(x, tolerance=_VIOLATION)
+        # The point (1 − t) tight + t x passes at t = lo and fails at t = hi; two batched
+        # grids of _LINE_POINTS bracket the boundary to 1 / _LINE_POINTS².
+        lo, hi = 0.0, 1.0
+        for _ in range(2):
+            t = np.linspace(lo, hi, _LINE_POINTS + 2)[1:-1]
+            pts = (1.0 - t)[:, None] * self.tight[None, :] + t[:, None] * x[None, :]
+            ok = (tc.log_values(pts) - tc.log_target).min(axis=1) >= 0
+            fail = np.flatnonzero(~ok)  # concave along the segment: the passing t are a prefix
+            first = int(fail[0]) if len(fail) else len(t)
+            lo, hi = (t[first - 1] if first > 0 else lo), (t[first] if first < len(t) else hi)
+        point = (1.0 - hi) * self.tight + hi * x
+        # Cuts of every group active there (the boundary point fails by a hair).
+        return tc.cuts(point, tolerance=0.0) or tc.cuts(x, tolerance=_VIOLATION)
+
+    def _purge(self) -> None:
+        sol = self.h.getSolution()
+        dual = np.asarray(sol.row_dual)[self.J:]
+        idle = np.array(self.idle) + 1
+        idle[np.abs(dual) > 1e-12] = 0
+        self.idle = idle.tolist()
+        drop = [k for k, (kind, age) in enumerate(zip(self.kind, self.idle)) if kind == "tangent" and age > _MAX_IDLE]
+        if drop:
+            rows = np.array(drop, dtype=np.int32) + self.J
+            self.h.deleteRows(len(rows), rows)
+            keep = np.ones(len(self.kind), dtype=bool)
+            keep[drop] = False
+            self.kind = [k for k, ok in zip(self.kind, keep) if ok]
+            self.idle = [a for a, ok in zip(self.idle, keep) if ok]
+            self.dropped += len(drop)
+
+    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int
+              ) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """LP bound over the box, its optimum and reduced costs; ``None`` when no point of the box meets the rows."""
+        g, c = self.flat_grade, self.flat_comp
+        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
+        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        ms = self.hs.HighsModelStatus
+        x = None
+        value = -math.inf
+        for round_ in range(rounds + 1):
+            self.h.run()
+            self.solves += 1
+            status = self.h.getModelStatus()
+            if status == ms.kInfeasible:
+                return None
+            if status != ms.kOptimal:
+                return -math.inf, np.zeros(self.n), np.zeros(self.n)
+            value = float(self.h.getInfo().objective_function_value)
+            sol = self.h.getSolution()
+            x = np.asarray(sol.col_value).copy()
+            reduced = np.asarray(sol.col_dual).copy()
+            self._purge()
+            if round_ == rounds:
+                break
+            found = self._boundary_cuts(x)
+            if not found:
+                break
+            for a, b in found:
+                self._add(a, b, "tangent")
+        return value - _LP_TOLERANCE * max(1.0, abs(value)), x, reduced
+
+    @property
+    def rows(self) -> int:
+        return len(self.kind)
+
+
+def _reduce(problem: AllocationProblem, lo: np.ndarray, hi: np.ndarray, passes) -> bool:
+    """Shrink ``hi`` with the exact probability; False when the box holds no passing point."""
+    if not passes(lo[None, :])[0]:
+        return False
+    span = hi - lo
+    movable = np.flatnonzero(span > 0)
+    if not len(movable):
+        return True
+    reps = span[movable]
+    comp = np.repeat(movable, reps)
+    grade = np.concatenate([np.arange(lo[j] + 1, hi[j] + 1) for j in movable])
+    cand = np.repeat(lo[None, :], len(comp), axis=0)
+    cand[np.arange(len(comp)), comp] = grade
+    ok = passes(cand)
+    at = 0
+    for j, r in zip(movable, reps):
+        seg = ok[at:at + r]
+        at += r
+        fail = np.flatnonzero(~seg)  # monotone: the passing grades are a prefix
+        if len(fail):
+            hi[j] = lo[j] + int(fail[0])
+    return True
+
+
+def tangent_search(
+    problem: AllocationProblem,
+    *,
+    time_limit: float = 60.0,
+    progress: Progress | None = None,
+) -> AllocationResult:
+    """Least-cost assignment with ``min`` group value ``≥ target`` by LP branch and bound.
+
+    The caller has checked that the tightest grades meet the target.
+
+    Parameters
+    ----------
+    problem
+        The allocation problem.
+    time_limit
+        Wall-clock limit (s).
+    progress
+        Called about twice a second with ``elapsed_s``, ``lower_bound``, ``upper_bound``,
+        ``nodes``, ``open``, ``evaluations``, ``master_solves`` (LP solves) and ``cuts``.
+
+    Returns
+    -------
+    AllocationResult
+        ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
+        the certified ``lower_bound`` and the ``gap``.
+    """
+    from allocator.allocation.search import _repair
+
+    start = time.perf_counter()
+    target = problem.target
+    n_grades = np.array(problem.n_grades, dtype=np.int64)
+    J = problem.n_components
+    offsets = problem.offsets
+    costs = problem.costs
+    evaluations = 0
+
+    def passes(points: np.ndarray) -> np.ndarray:
+        nonlocal evaluations
+        evaluations += len(points)
+        return np.atleast_1d(problem.min_probability(points)) >= target
+
+    cheapest = np.array([int(np.argmin(c)) for c in costs], dtype=np.int64)
+    best = _repair(problem, cheapest)
+    best_cost = float(problem.cost(best))
+    lp = _CutLP(problem, best)
+
+    def close(bound: float) -> bool:
+        return bound >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+
+    def consider(point: np.ndarray) -> None:
+        nonlocal best, best_cost
+        cost = float(problem.cost(point))
+        if cost < best_cost:
+            best, best_cost = point.copy(), cost
+
+    heap: list[tuple[float, int, np.ndarray, np.ndarray, int]] = []
+    tie = itertools.count()
+    heap.append((-math.inf, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS))
+    nodes = 0
+    status = "optimal"
+    last_report = start
+    grade_range = np.arange(max(problem.n_grades))
+    while heap:
+        if time.perf_counter() - start >= time_limit:
+            status = "time_limit"
+            break
+        bound, _, lo, hi, rounds = heapq.heappop(heap)
+        if close(bound):
+            heap.clear()
+            break
+        nodes += 1
+        if not _reduce(problem, lo, hi, passes):
+            continue
+        inside = (grade_range[None, :] >= lo[:, None]) & (grade_range[None, :] <= hi[:, None])
+        plain = np.full((J, len(grade_range)), np.inf)
+        for j, c in enumerate(costs):
+            plain[j, :len(c)] = c
+        x_cheap = np.argmin(np.where(inside, plain, np.inf), axis=1).astype(np.int64)
+        if passes(x_cheap[None, :])[0]:
+            consider(x_cheap)  # the box's least cost
+            continue
+        out = lp.bound(lo, hi, rounds)
+        if out is None:
+            continue
+        value, x, reduced = out
+        value = max(value, bound)
+        if close(value):
+            continue
+        # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
+        # by at least its reduced cost; grades that would reach the incumbent leave the range
+        # (from its ends, so that it stays a range). A raised lo is checked again by _reduce
+        # in the children.
+        room = best_cost - value + _LP_TOLERANCE * max(1.0, abs(best_cost))
+        for j in range(J):
+            a, b = int(lo[j]), int(hi[j])
+            col = offsets[j]
+            while a < b and x[col + a] < 1e-9 and reduced[col + a] > room:
+                a += 1
+            while b > a and x[col + b] < 1e-9 and reduced[col + b] > room:
+                b -= 1
+            lo[j], hi[j] = a, b
+        segs = [x[offsets[j]:offsets[j + 1]] for j in range(J)]
+        rounded = np.array([int(np.argmax(s)) for s in segs], dtype=np.int64)
+        spread = np.array([float(s @ (np.arange(len(s)) - s @ np.arange(len(s))) ** 2) for s in segs])
+        fractional = np.flatnonzero(np.array([s.max() < 1.0 - 1e-6 for s in segs]))
+        if not len(fractional):
+            if passes(rounded[None, :])[0]:
+                consider(rounded)  # integral LP optimum that passes: the box's optimum
+                continue
+            # Integral but failing: its tangent cut removes it; solve the box again.
+            heapq.heappush(heap, (value, next(tie), lo, hi, _NODE_ROUNDS + 2))
+            continue
+        if nodes % _REPAIR_EVERY == 1:
+            consider(_repair(problem, np.clip(rounded, lo, hi)))
+        j = int(fractional[np.argmax(spread[fractional])])
+        mean = float(segs[j] @ np.arange(len(segs[j])))
+        split = min(max(int(math.floor(mean)), int(lo[j])), int(hi[j]) - 1)
+        left_hi = hi.copy()
+        left_hi[j] = split
+        right_lo = lo.copy()
+        right_lo[j] = split + 1
+        heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS))
+        heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS))
+        now = time.perf_counter()
+        if progress is not None and now - last_report >= _REPORT_EVERY:
+            last_report = now
+            progress({"elapsed_s": now - start, "lower_bound": min(best_cost, heap[0][0]),
+                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "evaluations": evaluations,
+                      "master_solves": lp.solves, "cuts": dict(lp.added)})
+
+    if status == "time_limit" and not heap:
+        status = "optimal"
+    lower = best_cost if status == "optimal" else min(best_cost, heap[0][0])
+    optimal = status == "optimal"
+    probs = problem.probabilities(best)
+    gap = 0.0 if optimal else (best_cost - lower) / max(abs(best_cost), 1e-12)
+    return AllocationResult(
+        grades=problem.grades_of(best),
+        cost=best_cost,
+        probability=float(problem.combine(probs).min()),
+        probabilities=dict(zip(problem.constraint_names, map(float, probs))),
+        optimal=optimal,
+        iterations=lp.solves,
+        cuts=dict(lp.added),
+        solve_time_s=time.perf_counter() - start,
+        solver="tangent-bb",
+        status=status,
+        target=target,
+        radius=problem.radius,
+        lower_bound=float(lower),
+        gap=float(gap),
+        nodes=int(nodes),
+    )

@@ -1,0 +1,236 @@
+"""Tangent cuts: the gradient of P, the concavity of log P in the log-variances, valid rows.
+
+Oracles: central finite differences for the gradient; the concavity inequalities checked
+on random machines (shared parameters, near-singular covariances, low and high
+probabilities); every passing assignment of enumerated problems against every cut; and
+the LP branch and bound against brute force (the 200-instance oracle in
+test_allocation_search.py runs it too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from allocator.allocation import design
+from allocator.allocation.bruteforce import brute_force
+from allocator.allocation.exact import solve
+from allocator.allocation.problem import AllocationProblem
+from allocator.allocation.synthetic import random_problem
+from allocator.allocation.tangent import TangentCuts
+from allocator.model import load_model
+from allocator.prob import ball_probability, ball_probability_gradient
+
+
+def _spd(rng: np.random.Generator, m: int, spread: float) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.standard_normal((m, 3, 3)))
+    lam = np.exp(rng.uniform(-spread, 0.0, size=(m, 3)))
+    return np.einsum("mij,mj,mkj->mik", q, lam, q)
+
+
+def test_gradient_matches_central_differences() -> None:
+    rng = np.random.default_rng(3)
+    for spread in (0.1, 3.0, 9.0):  # near-isotropic, moderate, near-singular
+        cov = _spd(rng, 20, spread)
+        radius = float(rng.uniform(0.3, 2.0))
+        p, grad = ball_probability_gradient(cov, radius)
+        assert np.max(np.abs(p - ball_probability(cov, radius))) < 1e-13
+        assert np.allclose(grad, np.swapaxes(grad, 1, 2))
+        # Negative semi-definite (Anderson: P falls in the Loewner order).
+        assert np.linalg.eigvalsh(grad).max() <= 1e-12
+        h = 1e-3 * float(np.linalg.eigvalsh(cov).min())  # keeps cov ± e positive definite
+        for _ in range(3):
+            e = rng.standard_normal((3, 3))
+            e = (e + e.T) / 2 * h
+            fd = (ball_probability(cov + e, radius) - ball_probability(cov - e, radius)) / 2.0
+            want = np.einsum("mij,ij->m", grad, e)
+            assert np.max(np.abs(fd - want) / (1e-12 + np.abs(want))) < 1e-4
+
+
+def test_gradient_with_repeated_and_zero_eigenvalues() -> None:
+    # Isotropic and rank-one covariances: the spectral formula still holds.
+    radius = 1.0
+    for cov in (0.4 * np.eye(3), np.diag([0.5, 0.0, 0.0]), np.diag([0.3, 0.3, 1e-9])):
+        _, grad = ball_probability_gradient(cov[None], radius)
+        h = 1e-6
+        for i, j in ((0, 0), (1, 1), (2, 2), (0, 1)):
+            e = np.zeros((3, 3))
+            e[i, j] = e[j, i] = h
+            if np.linalg.eigvalsh(cov - e).min() >= 0:
+                fd = (ball_probability(cov + e, radius) - ball_probability(cov - e, radius)) / 2
+                assert fd == pytest.approx(float(np.sum(grad[0] * e)), abs=1e-12)
+            else:  # on the cone's edge: one-sided, first order
+                fd = ball_probability(cov + e, radius) - ball_probability(cov, radius)
+                assert fd == pytest.approx(float(np.sum(grad[0] * e)), abs=1e-9)
+
+
+def _log_p(jac: np.ndarray, u: np.ndarray, radius: float) -> float:
+    cov = np.einsum("rk,k,sk->rs", jac, np.exp(u), jac)
+    return float(np.log(ball_probability(cov, radius)))
+
+
+@pytest.mark.parametrize("n", [2, 4, 9])
+def test_log_probability_is_concave_in_the_log_variances(n: int) -> None:
+    # The theorem of allocator.allocation.tangent: midpoint concavity and the tangent
+    # inequality, at low and high probabilities, on Jacobians that mix directions.
+    rng = np.random.default_rng(n)
+    checked = 0
+    for _ in range(300):
+        jac = rng.standard_normal((3, n)) * rng.uniform(0.2, 3.0, size=n)
+        u, v = rng.uniform(-6.0, 1.0, size=(2, n))
+        radius = float(rng.uniform(0.3, 3.0))
+        fu, fv, fm = (_log_p(jac, w, radius) for w in (u, v, (u + v) / 2))
+        if min(fu, fv) < -30:
+            continue  # P below 1e-13: its absolute error is no longer small in log P
+        checked += 1
+        assert fm >= (fu + fv) / 2 - 1e-9
+        # Tangent plane at u (gradient of log P in u by the spectral formula).
+        cov = np.einsum("rk,k,sk->rs", jac, np.exp(u), jac)
+        p, grad = ball_probability_gradient(cov[None], radius)
+        g = np.exp(u) * np.einsum("rk,rs,sk->k", jac, grad[0], jac) / p[0]
+        assert fv <= fu + g @ (v - u) + 1e-9
+    assert checked >= 200
+
+
+def test_variance_space_is_not_convex_but_log_space_is() -> None:
+    # Why the cuts live in log-variances: two rank-one covariances on the boundary
+    # (arithmetic midpoint fails) while the geometric midpoint passes.
+    target = 0.667
+    from allocator.prob import necessary_variance_bound
+
+    a = necessary_variance_bound(target, 1.0)  # P(a Z² ≤ 1) = target
+    jac = np.eye(3)[:, :2]
+    mid_arith = ball_probability(np.diag([a / 2, a / 2, 0.0]), 1.0)
+    assert mid_arith < target - 0.05
+    # In log space the two points are (log a, −∞) and (−∞, log a); any finite stand-in
+    # (log a, log ε) and (log ε, log a) has a passing midpoint.
+    for eps in (1e-3, 1e-6):
+        u, v = np.log([a, eps * a]), np.log([eps * a, a])
+        assert _log_p(jac, (u + v) / 2, 1.0) >= np.log(target)
+
+
+def _with_zero_grade(problem: AllocationProblem) -> AllocationProblem:
+    # A tightest grade of variance zero for the first component (e.g. a perfect part).
+    var = [v.copy() for v in problem.variances]
+    var[0][0] = 0.0
+    return dataclasses.replace(problem, variances=tuple(var))
+
+
+def _with_shared_parameter(problem: AllocationProblem) -> AllocationProblem:
+    # Component 1 also adds variance to component 0's first parameter.
+    k = int(np.flatnonzero(problem.variances[0][-1] > 0)[0])
+    var = [v.copy() for v in problem.variances]
+    # Its own grade scale (non-decreasing), times the base variance of that parameter.
+    var[1][:, k] += 0.5 * var[0][0, k] * np.linspace(1.0, 3.0, len(var[1]))
+    return dataclasses.replace(problem, variances=tuple(var))
+
+
+@pytest.mark.parametrize("variant", ["plain", "zero grade", "shared parameter", "groups"])
+def test_every_cut_holds_at_every_passing_assignment(variant: str) -> None:
+    rows_checked = 0
+    tight_cuts = 0
+    for seed in range(40):
+        problem = random_problem(9100 + seed, n_components=(2, 4), n_grades=(2, 5), n_constraints=(1, 3),
+                                 monotone_costs=bool(seed % 2))
+        if variant == "zero grade":
+            problem = _with_zero_grade(problem)
+        elif variant == "shared parameter" and problem.n_components >= 2:
+            problem = _with_shared_parameter(problem)
+        elif variant == "groups":
+            problem = dataclasses.replace(problem, groups=tuple(i // 2 for i in range(problem.n_constraints)))
+        cuts = TangentCuts(problem)
+        points = np.array(list(itertools.product(*[range(g) for g in problem.n_grades])))
+        passing = points[problem.min_probability(points) >= problem.target]
+        onehots = np.array([cuts.onehot(g) for g in passing]).reshape(len(passing), cuts.n_columns)
+        rng = np.random.default_rng(seed)
+        tangent_points = [rng.random(cuts.n_columns) for _ in range(6)]
+        tangent_points += [cuts.onehot(g) for g in points[rng.choice(len(points), size=min(6, len(points)))]]
+        for x in tangent_points:
+            for a, b in cuts.cuts(x, violated_only=False):
+                assert np.all(np.isfinite(a)) and np.isfinite(b)
+                if len(onehots):
+                    assert (onehots @ a).max() <= b, f"seed {seed}: a passing assignment is cut off"
+                rows_checked += 1
+                # At an assignment the cut's left side is 0 (its own log-variances).
+                if x.max() == 1.0 and x.sum() == problem.n_components and not cuts.zero.any():
+                    assert abs(x @ a) < 1e-9
+                    tight_cuts += 1
+    assert rows_checked >= 300
+    if variant == "plain":
+        assert tight_cuts >= 100
+
+
+def test_cut_at_a_failing_assignment_removes_it() -> None:
+    removed = 0
+    for seed in range(30):
+        problem = random_problem(9300 + seed, n_components=(2, 5), n_grades=(3, 6), n_constraints=(1, 3),
+                                 infeasible_fraction=0.0)
+        cuts = TangentCuts(problem)
+        loose = problem.loosest()
+        if problem.min_probability(loose) >= problem.target:
+            continue
+        x = cuts.onehot(loose)
+        found = cuts.cuts(x)
+        assert found, f"seed {seed}: a failing assignment gives a violated cut"
+        assert any(x @ a > b for a, b in found)
+        removed += 1
+    assert removed >= 15
+
+
+def test_log_values_are_exact_at_assignments_and_batch_like_single_calls() -> None:
+    problem = random_problem(17, n_components=4, n_grades=(3, 5), n_constraints=3)
+    cuts = TangentCuts(problem)
+    rng = np.random.default_rng(0)
+    points = np.array([[rng.integers(g) for g in problem.n_grades] for _ in range(8)])
+    xs = np.array([cuts.onehot(g) for g in points])
+    batch = cuts.log_values(xs)
+    want = np.log(problem.combine(problem.probabilities(points)))
+    assert np.allclose(batch, want, atol=1e-12)
+    assert np.allclose(batch[3], cuts.log_values(xs[3]), atol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["shoe_last", "vmc_3axis", "five_axis", "written"])
+def test_tangent_search_on_machines(name: str) -> None:
+    if name == "written":
+        rng = np.random.default_rng(2)
+        n, comps = 9, 4
+        jac = rng.standard_normal((2, 3, n)) * np.array([1.0] * 5 + [200.0] * 4)
+        owner = np.arange(n) % comps
+        grades, variances, costs = [], [], []
+        for j in range(comps):
+            grades.append(tuple(range(3, 9)))
+            scale = 1.6 ** (2 * np.arange(6))
+            variances.append(scale[:, None] * np.where(owner == j, 1e-6 / np.abs(jac).mean(axis=(0, 1)) ** 2, 0.0))
+            costs.append(100.0 / (1.0 + np.arange(6)) + j)
+        problem = AllocationProblem(parameters=tuple(f"e{k}" for k in range(n)),
+                                    components=tuple(f"part{j}" for j in range(comps)), grades=tuple(grades),
+                                    variances=tuple(variances), costs=tuple(costs), fixed_variance=np.zeros(n),
+                                    jacobians=jac, constraint_names=("st1", "st2"), radius=0.01, target=0.6)
+    else:
+        machine = load_model(name)
+        res = design.allocate(machine, target=0.6, radius=0.05, mc_samples=0, with_relaxation=False)
+        problem = design.build_problem(machine, res.constraints, target=0.6, radius=0.05)
+    got = solve(problem, method="tangent")
+    assert got.optimal and got.solver == "tangent-bb" and got.gap == 0.0
+    assert problem.min_probability(problem.indices_of(got.grades)) >= problem.target
+    if problem.n_assignments <= 2_000_000:
+        assert got.cost == pytest.approx(brute_force(problem).cost, rel=1e-12)
+    else:
+        assert got.cost == pytest.approx(solve(problem, method="lattice").cost, rel=1e-12)
+
+
+def test_time_limited_tangent_run_reports_a_valid_certificate() -> None:
+    problem = random_problem(0, n_parameters=(40, 60), n_components=20, n_grades=(6, 8), n_constraints=6,
+                             monotone_costs=True, infeasible_fraction=0.0)
+    states: list[dict] = []
+    res = solve(problem, method="tangent", time_limit=1.0, progress=states.append)
+    assert not res.optimal and res.status == "time_limit"
+    assert 0.0 < res.gap < 1.0 and res.lower_bound < res.cost
+    assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
+    assert states and all(s["lower_bound"] <= s["upper_bound"] + 1e-9 for s in states)
+    # The lattice search, given more time, never proves a cost below the tangent bound.
+    longer = solve(problem, method="lattice", time_limit=3.0)
+    assert res.lower_bound <= longer.cost + 1e-9
