@@ -3,9 +3,10 @@
 Every figure comes from one process; where brute force can run (the paper case), the
 exact search is given as a ratio against it in the same run; elsewhere as wall time with
 the certificate (``optimal``, or the lower bound and gap at the time limit). In the scaling
-table "after" is the lattice branch and bound (``method="lattice"``, ``auto``'s choice on
-these instances) and "before" the persistent HiGHS master (``method="highspy"``), on the
-same seeds in the same process, one instance after the other.
+table "after" is ``solve``'s default (``method="auto"``: on these instances the lattice
+branch and bound below 15 components, the LP branch and bound on tangent cuts from 15) and
+"before" the lattice branch and bound alone (``method="lattice"``, the previous default), on
+the same seeds in the same process, one instance after the other.
 
 Sections:
 
@@ -82,7 +83,7 @@ def _run(problem, method: str, time_limit: float) -> dict[str, Any]:
                 "error": str(exc)[:120]}
     return {"target": problem.target, "seconds": time.perf_counter() - t0, "optimal": res.optimal, "cost": res.cost,
             "lower_bound": res.lower_bound, "gap": res.gap, "solves": res.iterations, "nodes": res.nodes,
-            "cuts": int(sum(res.cuts.values()))}
+            "cuts": int(sum(res.cuts.values())), "solver": res.solver}
 
 
 def _summary(runs: list[dict[str, Any]], time_limit: float) -> dict[str, Any]:
@@ -96,25 +97,26 @@ def _summary(runs: list[dict[str, Any]], time_limit: float) -> dict[str, Any]:
         "median_nodes": statistics.median([r["nodes"] for r in runs if r["nodes"] is not None] or [0]),
         "median_cuts": statistics.median([r["cuts"] for r in runs if r["cuts"] is not None] or [0]),
         "worst_gap": max(gaps) if gaps else None,
+        "solver": statistics.mode([r.get("solver") for r in runs]),
         "runs": runs,
     }
 
 
 def bench_scaling(quick: bool, time_limit: float, before_limit: float) -> dict[str, Any]:
-    """The scaling table: after (lattice search) and before (persistent master), same seeds."""
-    out: dict[str, Any] = {"after": {}, "before": {}, "after_method": "lattice", "before_method": "highspy"}
+    """The scaling table: after (``solve``'s default) and before (lattice search alone), same seeds."""
+    out: dict[str, Any] = {"after": {}, "before": {}, "after_method": "auto", "before_method": "lattice"}
     for n_comp in COMPONENTS:
         for m in CONSTRAINTS:
             seeds = 3 if quick else (20 if (n_comp, m) == (20, 6) else 10)
             key = f"{n_comp}x{m}"
-            for side, method, limit in (("before", "highspy", before_limit), ("after", "lattice", time_limit)):
+            for side, method, limit in (("before", "lattice", before_limit), ("after", "auto", time_limit)):
                 load = _load()
                 runs = [_run(scaling_instance(s, n_comp, m), method, limit) for s in range(seeds)]
                 out[side][key] = {**_summary(runs, limit), "load_before": load}
                 row = out[side][key]
                 print(f"{side:6s} {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
                       f"{row['proven']}/{row['seeds']}  solves {row['median_solves']}  nodes {row['median_nodes']}  "
-                      f"worst gap {row['worst_gap']}  load {load[0]}", flush=True)
+                      f"worst gap {row['worst_gap']}  {row['solver']}  load {load[0]}", flush=True)
     return out
 
 
@@ -194,6 +196,11 @@ def _gap(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f} %"
 
 
+_SEARCH = {"lattice-bb": "the lattice search", "tangent-bb": "the LP branch and bound on tangent cuts",
+           "HIGHS-persistent": "the persistent master"}
+_SEARCH_SHORT = {"lattice-bb": "lattice", "tangent-bb": "tangent", "HIGHS-persistent": "master"}
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's allocation performance text, every number from ``record``."""
     paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
@@ -206,7 +213,7 @@ def readme_block(record: dict[str, Any]) -> str:
         "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
         f"average {min(loads):.1f}–{max(loads):.1f} during the table on 2 cores; "
         "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in "
-        f"{paper['seconds'] * 1000:.0f} ms warm by `solve`'s default (the lattice search, {paper['nodes']} boxes), "
+        f"{paper['seconds'] * 1000:.0f} ms warm by `solve`'s default ({_SEARCH[paper['solver']]}, {paper['nodes']} boxes), "
         f"{paper['ratio_brute_over_search']:.1f}× faster than brute force over its "
         f"{assignments} assignments in the same run "
         f"({paper['brute_force_seconds'] * 1000:.0f} ms), {paper['ratio_master_over_search']:.1f}× faster than the "
@@ -222,17 +229,19 @@ def readme_block(record: dict[str, Any]) -> str:
     lines = textwrap.wrap(prose, width=90) + [
         "",
         f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance;",
-        f"after: the lattice search, before: the persistent master ({b_limit:g} s), same seeds:",
+        f"after: `solve`'s default, before: the lattice search alone ({b_limit:g} s), same seeds:",
         "",
-        "| components | constraints | median s | max s | proven | boxes | worst gap | before: median s | before: proven | before: worst gap |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| components | constraints | after: search | median s | max s | proven | boxes | worst gap | "
+        "before: median s | before: proven | before: worst gap |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in after.items():
         n_comp, m = key.split("x")
         old = before.get(key)
         old_text = (f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']} | {_gap(old['worst_gap'])}"
                     if old else "– | – | –")
-        lines.append(f"| {n_comp} | {m} | {row['median_s']:.2f} | {row['max_s']:.2f} | {row['proven']}/{row['seeds']} | "
+        lines.append(f"| {n_comp} | {m} | {_SEARCH_SHORT[row['solver']]} | {row['median_s']:.2f} | {row['max_s']:.2f} | "
+                     f"{row['proven']}/{row['seeds']} | "
                      f"{row['median_nodes']:g} | {_gap(row['worst_gap'])} | {old_text} |")
     return "\n".join(lines) + "\n"
 

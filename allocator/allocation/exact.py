@@ -346,6 +346,13 @@ def _prefer_lattice(problem: AllocationProblem, pool: object | None) -> bool:
 # ``method="auto"`` runs the lattice search.
 _LATTICE_DENSITY = 0.5
 
+# Components from which ``method="auto"`` takes the LP branch and bound on tangent cuts
+# rather than the lattice search (where the latter would be chosen). Measured in
+# experiments/bench_allocation_scale.py: on 10 components the lattice search's cheap boxes
+# prove faster (median 0.2 s against 1 s); from 20 the tangent LP's bound is what
+# matters (20 × 6: gaps at the limit of 3 % against 12–22 %; 40 × 24: 3–7 % against 42 %).
+_TANGENT_FROM = 15
+
 # Probability evaluations (assignments × constraints) below which ``method="auto"``
 # enumerates: ~2 µs each in batches, i.e. ~20 ms, about one master solve.
 _ENUMERATE_BELOW = 10_000
@@ -388,7 +395,11 @@ def solve(
         (:mod:`allocator.allocation.lattice`: boxes decided by the exact probability at
         their corners, Lagrangian and LP bounds; ``auto``'s choice when no cut pool is
         given and most components act on most constraints); ``"cvxpy"`` the
-        solver-independent reference route (master rebuilt through cvxpy each iteration).
+        solver-independent reference route (master rebuilt through cvxpy each iteration);
+        ``"tangent"`` the LP branch and bound on tangent and hull cuts
+        (:mod:`allocator.allocation.branching`: ``log P`` is concave in the log-variances,
+        so its tangent planes are valid rows that touch the feasible set; ``auto``'s choice
+        where it would take the lattice search and there are at least 15 components).
     pool
         A :class:`~allocator.allocation.search.SearchPool` of cuts from earlier solves
         (highspy route only).
@@ -432,11 +443,12 @@ def solve(
         found = brute_force(problem)
         if found is not None:
             return found
-    if method == "tangent":
+    dense = method == "auto" and _prefer_lattice(problem, pool)
+    if method == "tangent" or (dense and problem.n_components >= _TANGENT_FROM):
         from allocator.allocation.branching import tangent_search
 
         return tangent_search(problem, time_limit=time_limit, progress=progress)
-    if method == "lattice" or (method == "auto" and _prefer_lattice(problem, pool)):
+    if method == "lattice" or dense:
         from allocator.allocation.lattice import lattice_search
 
         return lattice_search(problem, time_limit=time_limit, progress=progress)

@@ -39,7 +39,6 @@ import numpy as np
 
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
-from allocator.allocation.tangent import TangentCuts
 
 __all__ = ["lattice_search"]
 
@@ -54,11 +53,6 @@ _REPAIR_EVERY = 32
 _LP_TOLERANCE = 1e-7
 # Right-hand-side slack of the hull rows, as in the persistent master.
 _SLACK = 1e-9
-# Rounds of tangent-cut separation per box LP, and at the root (where the LP is converged
-# to the relaxation's bound); violations below the tolerance (in log P) are left.
-_NODE_ROUNDS = 2
-_ROOT_ROUNDS = 400
-_TANGENT_TOLERANCE = 1e-7
 
 Progress = Callable[[dict], None]
 
@@ -121,6 +115,8 @@ class _BoxLP:
                 row = hull.row(i, w, basis)
                 if row is not None:
                     rows.append(row)
+        if not rows:
+            return
         self.problem = problem
         self.n = n = int(problem.offsets[-1])
         self.cols = np.arange(n, dtype=np.int32)
@@ -133,63 +129,27 @@ class _BoxLP:
         h.changeColsCost(n, self.cols, self.costs)
         J = self.J = problem.n_components
         h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
-        self.rows: list[np.ndarray] = []
-        self.rhs: list[float] = []
-        for row in rows:
-            self._add(row, 1.0 + _SLACK)
-        self.hull_rows = len(self.rows)
-        self.tangent = TangentCuts(problem)
-        for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
-            self._add(a, b)
+        self.A = np.array(rows)
+        for row in self.A:
+            nz = np.flatnonzero(row)
+            h.addRow(-inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), row[nz].astype(float))
         self.solves = 0
         self.ok = True
 
-    def _add(self, row: np.ndarray, rhs: float) -> None:
-        # Scaled to unit largest coefficient: tangent rows span many decades.
-        scale = float(np.abs(row).max())
-        if not scale > 0:
-            return
-        row, rhs = row / scale, rhs / scale
-        nz = np.flatnonzero(row)
-        self.h.addRow(-self.hs.kHighsInf, rhs, len(nz), nz.astype(np.int32), row[nz].astype(float))
-        self.rows.append(row)
-        self.rhs.append(rhs)
-
-    @property
-    def A(self) -> np.ndarray:
-        return np.array(self.rows)
-
-    @property
-    def tangent_rows(self) -> int:
-        return len(self.rows) - self.hull_rows
-
-    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int = _NODE_ROUNDS) -> float | None:
-        """LP lower bound over the box; ``None`` when no point of the box meets the cuts.
-
-        Up to ``rounds`` times, the tangent cuts that the LP optimum violates are added
-        (to the one model: they hold for every box) and the LP is solved again.
-        """
+    def bound(self, lo: np.ndarray, hi: np.ndarray) -> float | None:
+        """LP lower bound over the box; ``None`` when no point of the box meets the cuts."""
         g, c = self.flat_grade, self.flat_comp
         upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
         self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        self.h.run()
+        self.solves += 1
+        status = self.h.getModelStatus()
         ms = self.hs.HighsModelStatus
-        for round_ in range(rounds + 1):
-            self.h.run()
-            self.solves += 1
-            status = self.h.getModelStatus()
-            if status == ms.kInfeasible:
-                return None
-            if status != ms.kOptimal:
-                return -math.inf
-            value = float(self.h.getInfo().objective_function_value)
-            if round_ == rounds:
-                break
-            x = np.asarray(self.h.getSolution().col_value)
-            found = self.tangent.cuts(x, tolerance=_TANGENT_TOLERANCE)
-            if not found:
-                break
-            for a, b in found:
-                self._add(a, b)
+        if status == ms.kInfeasible:
+            return None
+        if status != ms.kOptimal:
+            return -math.inf
+        value = float(self.h.getInfo().objective_function_value)
         return value - _LP_TOLERANCE * max(1.0, abs(value))
 
     def tables(self) -> list[tuple[np.ndarray, float]]:
@@ -198,7 +158,8 @@ class _BoxLP:
         mu = np.maximum(-dual, 0.0)  # HiGHS: ≤-rows of a minimisation have non-positive duals
         if not np.any(mu > 0):
             return []
-        return [(self.costs + mu @ self.A, -float(mu @ np.array(self.rhs)))]
+        # The rows hold up to 1 + _SLACK for passing points, hence the constant.
+        return [(self.costs + mu @ self.A, -(1.0 + _SLACK) * float(mu.sum()))]
 
 
 def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarray,
@@ -284,14 +245,11 @@ def lattice_search(
     best = _greedy(problem, cheapest)
     best_cost = float(problem.cost(best))
     lp = _BoxLP(problem, best)
-    root_lp = lp.bound(problem.tightest(), n_grades - 1, rounds=_ROOT_ROUNDS) if lp.ok else -math.inf
+    root_lp = lp.bound(problem.tightest(), n_grades - 1) if lp.ok else -math.inf
     if root_lp is None:
         root_lp = -math.inf  # cannot happen (the incumbent meets the cuts); bound nothing
     tables = _Tables(problem, lp.tables() if lp.ok and math.isfinite(root_lp) else [])
-    counts = {"hull": lp.hull_rows if lp.ok else 0}
-
-    def cut_counts() -> dict[str, int]:
-        return {**counts, "tangent": lp.tangent_rows if lp.ok else 0}
+    counts = {"hull": len(lp.A) if lp.ok else 0}
     nodes = 0
     evaluations = 0
 
@@ -420,7 +378,7 @@ def lattice_search(
             progress({"elapsed_s": now - start, "lower_bound": heap[0][0] if heap else best_cost,
                       "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "evaluations": evaluations,
                       "master_solves": 0,
-                      "cuts": cut_counts()})
+                      "cuts": dict(counts)})
 
     lower = best_cost if (status == "optimal" or not heap) else min(best_cost, heap[0][0])
     if status == "time_limit" and not heap:
@@ -436,7 +394,7 @@ def lattice_search(
         probabilities=dict(zip(problem.constraint_names, map(float, probs))),
         optimal=optimal,
         iterations=0,  # no MILP master: the work is in ``nodes``
-        cuts=cut_counts(),
+        cuts=counts,
         solve_time_s=elapsed,
         solver="lattice-bb",
         status=status,
