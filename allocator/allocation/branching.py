@@ -57,7 +57,7 @@ _VIOLATION = 1e-7
 _ROOT_ROUNDS = 200
 _NODE_ROUNDS = 2
 # Points per batched grid when bracketing the boundary on the segment tightest → LP point.
-_LINE_POINTS = 15
+_LINE_POINTS = 9
 # A tangent row slack for this many consecutive solves is dropped.
 _MAX_IDLE = 40
 _REPORT_EVERY = 0.5
@@ -279,28 +279,30 @@ def tangent_search(
         if cost < best_cost:
             best, best_cost = point.copy(), cost
 
-    heap: list[tuple[float, int, np.ndarray, np.ndarray, int]] = []
+    # Open boxes (bound, tie, lo, hi, separation rounds, whether lo moved since its last
+    # reduction: the reduction depends on lo only, so a child that keeps lo skips it).
+    heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
     tie = itertools.count()
-    heap.append((-math.inf, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS))
+    heap.append((-math.inf, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
     nodes = 0
     status = "optimal"
     last_report = start
     grade_range = np.arange(max(problem.n_grades))
+    plain = np.full((J, len(grade_range)), np.inf)
+    for j, c in enumerate(costs):
+        plain[j, :len(c)] = c
     while heap:
         if time.perf_counter() - start >= time_limit:
             status = "time_limit"
             break
-        bound, _, lo, hi, rounds = heapq.heappop(heap)
+        bound, _, lo, hi, rounds, moved = heapq.heappop(heap)
         if close(bound):
             heap.clear()
             break
         nodes += 1
-        if not _reduce(problem, lo, hi, passes):
+        if moved and not _reduce(problem, lo, hi, passes):
             continue
         inside = (grade_range[None, :] >= lo[:, None]) & (grade_range[None, :] <= hi[:, None])
-        plain = np.full((J, len(grade_range)), np.inf)
-        for j, c in enumerate(costs):
-            plain[j, :len(c)] = c
         x_cheap = np.argmin(np.where(inside, plain, np.inf), axis=1).astype(np.int64)
         if passes(x_cheap[None, :])[0]:
             consider(x_cheap)  # the box's least cost
@@ -308,15 +310,17 @@ def tangent_search(
         out = lp.bound(lo, hi, rounds)
         if out is None:
             continue
-        value, x, reduced = out
-        value = max(value, bound)
+        lp_value, x, reduced = out
+        value = max(lp_value, bound)
         if close(value):
             continue
         # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
         # by at least its reduced cost; grades that would reach the incumbent leave the range
         # (from its ends, so that it stays a range). A raised lo is checked again by _reduce
         # in the children.
-        room = best_cost - value + _LP_TOLERANCE * max(1.0, abs(best_cost))
+        # The reduced costs belong to the LP's own optimum, not to the inherited bound.
+        room = best_cost - lp_value + _LP_TOLERANCE * max(1.0, abs(best_cost))
+        lo_moved = False
         for j in range(J):
             a, b = int(lo[j]), int(hi[j])
             col = offsets[j]
@@ -324,6 +328,7 @@ def tangent_search(
                 a += 1
             while b > a and x[col + b] < 1e-9 and reduced[col + b] > room:
                 b -= 1
+            lo_moved |= a != lo[j]
             lo[j], hi[j] = a, b
         segs = [x[offsets[j]:offsets[j + 1]] for j in range(J)]
         rounded = np.array([int(np.argmax(s)) for s in segs], dtype=np.int64)
@@ -334,7 +339,7 @@ def tangent_search(
                 consider(rounded)  # integral LP optimum that passes: the box's optimum
                 continue
             # Integral but failing: its tangent cut removes it; solve the box again.
-            heapq.heappush(heap, (value, next(tie), lo, hi, _NODE_ROUNDS + 2))
+            heapq.heappush(heap, (value, next(tie), lo, hi, _NODE_ROUNDS + 2, lo_moved))
             continue
         if nodes % _REPAIR_EVERY == 1:
             consider(_repair(problem, np.clip(rounded, lo, hi)))
@@ -345,8 +350,8 @@ def tangent_search(
         left_hi[j] = split
         right_lo = lo.copy()
         right_lo[j] = split + 1
-        heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS))
-        heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS))
+        heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
+        heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
         now = time.perf_counter()
         if progress is not None and now - last_report >= _REPORT_EVERY:
             last_report = now
