@@ -3,6 +3,8 @@
 - ``AllocationProblem``: the abstract problem (grades, variances, costs, Jacobians).
 - ``solve``: exact MILP master + probability-oracle cuts (HiGHS, SCIPY fallback).
 - ``brute_force``: enumeration, the oracle for small instances.
+- ``TangentCuts``: valid linear rows from the concavity of ``log P`` in the
+  log-variances, for one's own master problems.
 - ``relax``: convex continuous relaxation (LMI, Clarabel): a lower bound and a
   continuous design.
 - ``pareto_front`` / ``best_probability_within_budget``: cost against target.
@@ -24,6 +26,7 @@ _WHERE = {
     "AllocationProblem": "problem",
     "RelaxationResult": "relaxation", "relax": "relaxation",
     "AllocationResult": "result",
+    "TangentCuts": "tangent",
 }
 
 
@@ -58,4 +61,5 @@ __all__ = [
     "Spotts",
     "Exponential",
     "cost_model_from_dict",
+    "TangentCuts",
 ]

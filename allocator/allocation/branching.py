@@ -38,6 +38,7 @@ from typing import Callable
 
 import numpy as np
 
+from allocator.allocation.lattice import hull_rows, reduce_box
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.allocation.tangent import TangentCuts
@@ -89,16 +90,8 @@ class _CutLP:
         self.tangent = TangentCuts(problem)
         self.added = {"hull": 0, "tangent": 0}
         self.dropped = 0
-        hull = _search._HullRows(problem)
-        covs = problem.covariances(incumbent)
-        eye = np.eye(3)
-        for i in range(problem.n_constraints):
-            _, vecs = np.linalg.eigh(covs[i])
-            vecs = vecs[:, ::-1]
-            for w, basis in [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]:
-                row = hull.row(i, w, basis)
-                if row is not None:
-                    self._add(row, 1.0 + _SLACK, "hull")
+        for row in hull_rows(problem, incumbent):
+            self._add(row, 1.0 + _SLACK, "hull")
         self.tight = self.tangent.onehot(problem.tightest())
         for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
             self._add(a, b, "tangent")
@@ -200,30 +193,6 @@ def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray
     return np.array([float(s @ np.abs(c - s @ c)) for s, c in zip(segs, costs)])
 
 
-def _reduce(problem: AllocationProblem, lo: np.ndarray, hi: np.ndarray, passes) -> bool:
-    """Shrink ``hi`` with the exact probability; False when the box holds no passing point."""
-    if not passes(lo[None, :])[0]:
-        return False
-    span = hi - lo
-    movable = np.flatnonzero(span > 0)
-    if not len(movable):
-        return True
-    reps = span[movable]
-    comp = np.repeat(movable, reps)
-    grade = np.concatenate([np.arange(lo[j] + 1, hi[j] + 1) for j in movable])
-    cand = np.repeat(lo[None, :], len(comp), axis=0)
-    cand[np.arange(len(comp)), comp] = grade
-    ok = passes(cand)
-    at = 0
-    for j, r in zip(movable, reps):
-        seg = ok[at:at + r]
-        at += r
-        fail = np.flatnonzero(~seg)  # monotone: the passing grades are a prefix
-        if len(fail):
-            hi[j] = lo[j] + int(fail[0])
-    return True
-
-
 def tangent_search(
     problem: AllocationProblem,
     *,
@@ -300,7 +269,7 @@ def tangent_search(
             heap.clear()
             break
         nodes += 1
-        if moved and not _reduce(problem, lo, hi, passes):
+        if moved and not reduce_box(lo, hi, passes):
             continue
         inside = (grade_range[None, :] >= lo[:, None]) & (grade_range[None, :] <= hi[:, None])
         x_cheap = np.argmin(np.where(inside, plain, np.inf), axis=1).astype(np.int64)

@@ -104,17 +104,7 @@ class _BoxLP:
         import highspy
 
         self.hs = highspy
-        hull = _search._HullRows(problem)
-        rows: list[np.ndarray] = []
-        covs = problem.covariances(incumbent)
-        eye = np.eye(3)
-        for i in range(problem.n_constraints):
-            _, vecs = np.linalg.eigh(covs[i])
-            vecs = vecs[:, ::-1]
-            for w, basis in [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]:
-                row = hull.row(i, w, basis)
-                if row is not None:
-                    rows.append(row)
+        rows = hull_rows(problem, incumbent)
         if not rows:
             return
         self.problem = problem
@@ -160,6 +150,53 @@ class _BoxLP:
             return []
         # The rows hold up to 1 + _SLACK for passing points, hence the constant.
         return [(self.costs + mu @ self.A, -(1.0 + _SLACK) * float(mu.sum()))]
+
+
+def hull_rows(problem: AllocationProblem, incumbent: np.ndarray) -> list[np.ndarray]:
+    """Hull rows ``a·x ≤ 1`` (one-hot ``x``): the trace at every constraint, and every
+    tabulated weight in the eigenbasis of the incumbent's covariance there."""
+    from allocator.allocation import search as _search
+
+    hull = _search._HullRows(problem)
+    rows: list[np.ndarray] = []
+    covs = problem.covariances(incumbent)
+    eye = np.eye(3)
+    for i in range(problem.n_constraints):
+        _, vecs = np.linalg.eigh(covs[i])
+        vecs = vecs[:, ::-1]
+        for w, basis in [(np.ones(3), eye)] + [(w, vecs) for w in hull.weights]:
+            row = hull.row(i, w, basis)
+            if row is not None:
+                rows.append(row)
+    return rows
+
+
+def reduce_box(lo: np.ndarray, hi: np.ndarray, passes: Callable[[np.ndarray], np.ndarray]) -> bool:
+    """Shrink ``hi`` in place with the exact probability; False when the box holds no passing point.
+
+    The box is empty when its tightest corner ``lo`` fails; otherwise ``hi_j`` falls to the
+    loosest grade that passes with the other components at ``lo`` (one batched call; by
+    monotonicity the passing grades of a component are a prefix of its range).
+    """
+    if not passes(lo[None, :])[0]:
+        return False
+    span = hi - lo
+    movable = np.flatnonzero(span > 0)
+    if not len(movable):
+        return True
+    reps = span[movable]
+    comp = np.repeat(movable, reps)
+    grade = np.concatenate([np.arange(lo[j] + 1, hi[j] + 1) for j in movable])
+    cand = np.repeat(lo[None, :], len(comp), axis=0)
+    cand[np.arange(len(comp)), comp] = grade
+    ok = passes(cand)
+    at = 0
+    for j, r in zip(movable, reps):
+        fail = np.flatnonzero(~ok[at:at + r])
+        at += r
+        if len(fail):
+            hi[j] = lo[j] + int(fail[0])
+    return True
 
 
 def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarray,
@@ -263,26 +300,8 @@ def lattice_search(
         lo_moved = True
         while True:
             if lo_moved:
-                if not passes(lo[None, :])[0]:
+                if not reduce_box(lo, hi, passes):
                     return None
-                # Largest passing grade per component with the others at lo.
-                span = hi - lo
-                movable = np.flatnonzero(span > 0)
-                if len(movable):
-                    reps = span[movable]
-                    comp = np.repeat(movable, reps)
-                    grade = np.concatenate([np.arange(lo[j] + 1, hi[j] + 1) for j in movable])
-                    cand = np.repeat(lo[None, :], len(comp), axis=0)
-                    cand[np.arange(len(comp)), comp] = grade
-                    ok = passes(cand)
-                    start_at = 0
-                    for j, r in zip(movable, reps):
-                        seg = ok[start_at:start_at + r]
-                        start_at += r
-                        # Monotone: the passing grades are a prefix (first failure ends it).
-                        fail = np.flatnonzero(~seg)
-                        if len(fail):
-                            hi[j] = lo[j] + int(fail[0])
                 lo_moved = False
             bound, mins = tables.bounds(lo, hi)
             top = float(bound.max())
