@@ -201,6 +201,11 @@ _SEARCH = {"lattice-bb": "the lattice search", "tangent-bb": "the LP branch and 
 _SEARCH_SHORT = {"lattice-bb": "lattice", "tangent-bb": "tangent", "HIGHS-persistent": "master"}
 
 
+def _span(values: list[float]) -> str:
+    lo, hi = f"{min(values):.1f}", f"{max(values):.1f}"
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's allocation performance text, every number from ``record``."""
     paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
@@ -211,7 +216,7 @@ def readme_block(record: dict[str, Any]) -> str:
     assignments = f"{paper['assignments']:,d}".replace(",", " ")
     prose = (
         "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
-        f"average {min(loads):.1f}–{max(loads):.1f} during the table on 2 cores; "
+        f"average {_span(loads)} during the table on 2 cores; "
         "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in "
         f"{paper['seconds'] * 1000:.0f} ms warm by `solve`'s default ({_SEARCH[paper['solver']]}, {paper['nodes']} boxes), "
         f"{paper['ratio_brute_over_search']:.1f}× faster than brute force over its "

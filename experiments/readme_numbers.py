@@ -327,6 +327,13 @@ def block_performance_allocation() -> str:
     return bench_allocation_scale.readme_block(_load("bench_allocation_scale.json"))
 
 
+def block_allocation_limits() -> str:
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import allocation_limits
+
+    return allocation_limits.readme_block(_load("allocation_limits.json"))
+
+
 def block_rare_failures() -> str:
     sys.path.insert(0, str(ROOT / "experiments"))
     import bench_importance
@@ -383,6 +390,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "performance-mc": block_performance_mc,
     "performance-startup": block_performance_startup,
     "performance-allocation": block_performance_allocation,
+    "allocation-limits": block_allocation_limits,
     "rare-failures": block_rare_failures,
     "dask": block_dask,
     "certificate-yield": block_certificate_yield,

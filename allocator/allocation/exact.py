@@ -348,9 +348,9 @@ _LATTICE_DENSITY = 0.5
 
 # Components from which ``method="auto"`` takes the LP branch and bound on tangent cuts
 # rather than the lattice search (where the latter would be chosen). Measured in
-# experiments/bench_allocation_scale.py: on 10 components the lattice search's cheap boxes
-# prove faster (median 0.2 s against 1 s); from 20 the tangent LP's bound is what
-# matters (20 × 6: gaps at the limit of 3 % against 12–22 %; 40 × 24: 3–7 % against 42 %).
+# experiments/bench_allocation_scale.py and experiments/allocation_limits.py: on 10
+# components the lattice search's cheap boxes prove faster; from 20 the tangent LP's bound
+# is what matters (every cell proves more instances and leaves a gap 3-9x smaller).
 _TANGENT_FROM = 15
 
 # Probability evaluations (assignments × constraints) below which ``method="auto"``

@@ -1,0 +1,168 @@
+"""What limits the exact allocation: how far each relaxation sits below the optimum, and why.
+
+Three measurements on the scaling benchmark's instances (``bench_allocation_scale.py``):
+
+* ``root``: on the 10-component × 6-constraint seeds, where every instance is proven, the
+  root LP bound with hull rows only, and with hull and converged tangent rows, as a gap
+  below the proven optimum.
+* ``curvature``: on the 40 × 24 instance of seed 0, the converged root LP; the MILP over the
+  root's rows (HiGHS, the rows frozen); whether that MILP's optimum passes, and its P. A MILP
+  optimum that meets every root row and still fails shows that the gap is curvature of the
+  feasible set (rows are needed near each candidate), not integrality.
+* ``long_run``: the tangent branch and bound on that instance for a longer limit: the bound
+  at the end, boxes and gap.
+
+Usage::
+
+    python experiments/allocation_limits.py [--long-limit 60] [--out experiments/results/allocation_limits.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+_HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE.parent))
+sys.path.insert(0, str(_HERE))
+
+import numpy as np  # noqa: E402
+
+from allocator.allocation import branching  # noqa: E402
+from allocator.allocation.exact import solve  # noqa: E402
+from allocator.allocation.search import _repair  # noqa: E402
+from allocator.report.io import write_json  # noqa: E402
+from bench_allocation_scale import scaling_instance  # noqa: E402
+
+DEFAULT_OUT = _HERE / "results" / "allocation_limits.json"
+
+
+def _root_bound(problem, incumbent: np.ndarray, tangent: bool) -> float:
+    lp = branching._CutLP(problem, incumbent)
+    if not tangent:
+        # Hull rows only: drop the incumbent's tangent rows and separate none.
+        rows = [k for k, kind in enumerate(lp.kind) if kind == "tangent"]
+        if rows:
+            lp.h.deleteRows(len(rows), np.array(rows, dtype=np.int32) + lp.J)
+            lp.kind = [k for k in lp.kind if k != "tangent"]
+            lp.idle = [0] * len(lp.kind)
+    out = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=branching._ROOT_ROUNDS if tangent else 0)
+    return out[0]
+
+
+def measure_root(seeds: int = 10) -> dict[str, Any]:
+    rows = []
+    for seed in range(seeds):
+        problem = scaling_instance(seed, 10, 6)
+        best = solve(problem, method="lattice", time_limit=120.0)
+        start = _repair(problem, problem.indices_of(best.grades))
+        hull = _root_bound(problem, start, tangent=False)
+        both = _root_bound(problem, start, tangent=True)
+        rows.append({"seed": seed, "optimum": best.cost, "optimal": best.optimal,
+                     "hull_gap": (best.cost - hull) / best.cost, "tangent_hull_gap": (best.cost - both) / best.cost})
+    hull_gaps = [r["hull_gap"] for r in rows]
+    both_gaps = [r["tangent_hull_gap"] for r in rows]
+    return {"instances": "10 components x 6 constraints", "rows": rows,
+            "hull_gap_range": [min(hull_gaps), max(hull_gaps)], "hull_gap_median": statistics.median(hull_gaps),
+            "tangent_hull_gap_range": [min(both_gaps), max(both_gaps)],
+            "tangent_hull_gap_median": statistics.median(both_gaps)}
+
+
+def measure_curvature(seed: int = 0, milp_limit: float = 120.0) -> dict[str, Any]:
+    import highspy
+
+    problem = scaling_instance(seed, 40, 24)
+    cheapest = np.array([int(np.argmin(c)) for c in problem.costs])
+    incumbent = _repair(problem, cheapest)
+    lp = branching._CutLP(problem, incumbent)
+    root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=branching._ROOT_ROUNDS)
+    h = lp.h
+    h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
+    h.setOptionValue("time_limit", milp_limit)
+    t0 = time.perf_counter()
+    h.run()
+    milp_s = time.perf_counter() - t0
+    status = h.getModelStatus()
+    x = np.asarray(h.getSolution().col_value)
+    point = np.array([int(np.argmax(x[problem.offsets[j]:problem.offsets[j + 1]])) for j in range(problem.n_components)])
+    value = float(h.getInfo().objective_function_value)
+    return {"instance": f"40 components x 24 constraints, seed {seed}", "target": problem.target,
+            "incumbent_cost": float(problem.cost(incumbent)), "root_bound": root, "root_rows": lp.rows,
+            "milp_status": str(status).split(".")[-1], "milp_seconds": milp_s, "milp_bound": value,
+            "milp_point_probability": float(problem.min_probability(point)),
+            "milp_point_passes": bool(problem.min_probability(point) >= problem.target)}
+
+
+def measure_long_run(seed: int = 0, limit: float = 60.0) -> dict[str, Any]:
+    problem = scaling_instance(seed, 40, 24)
+    res = solve(problem, method="tangent", time_limit=limit)
+    return {"instance": f"40 components x 24 constraints, seed {seed}", "time_limit_s": limit,
+            "seconds": res.solve_time_s, "cost": res.cost, "lower_bound": res.lower_bound, "gap": res.gap,
+            "boxes": res.nodes, "optimal": res.optimal}
+
+
+def readme_block(record: dict[str, Any]) -> str:
+    """The README's paragraph on what limits the exact allocation, every number from ``record``."""
+    r, c, long = record["root"], record["curvature"], record["long_run"]
+    lo, hi = r["hull_gap_range"]
+    t_lo, t_hi = r["tangent_hull_gap_range"]
+    best = min(c["incumbent_cost"], long["cost"])  # the best assignment either run found
+    root_gap = (best - c["root_bound"]) / best
+    closed = (c["milp_bound"] - c["root_bound"]) / best
+    end_gap = long["gap"]
+    boxes = f"{long['boxes']:,d}".replace(",", "\u00a0")  # no line break inside the number
+    text = (
+        "What limits it now (`python experiments/allocation_limits.py`, "
+        "`experiments/results/allocation_limits.json`, load average "
+        f"{record['load_before'][0]:.1f}). The hull rows are linear in the variances and must admit "
+        f"rank-one covariances, so on their own they sit {lo:.1%}–{hi:.1%} below the optimum at the root "
+        f"of the 10-component × 6-constraint instances; with the converged tangent rows the root is "
+        f"{t_lo:.1%}–{t_hi:.1%} below. The tangent rows are exact where they touch, and the LP with them "
+        "is the convex relaxation in log-variances: converged at the root of the 40 × 24 instance of "
+        f"seed 0 it is {root_gap:.1%} below the best assignment found, and the MILP over the root's "
+        f"{c['root_rows']} rows closes only {closed * 100:.1f} points of that. The rest is curvature, "
+        "not integrality: that MILP's optimum meets every root row yet has "
+        f"P = {c['milp_point_probability']:.3f} against a target of {c['target']:.3f}. Rounding 40 "
+        "components off the continuous optimum, some up and some down, cancels to first order and "
+        "loses to second order, so a proof needs tangent rows near each candidate region, which the "
+        f"branch and bound places one box at a time: on that instance {boxes} boxes in "
+        f"{long['seconds']:.0f} s leave the bound {end_gap:.1%} below the incumbent. On 10 components "
+        "the lattice search's cheap boxes prove faster, and `auto` keeps it there; on the robust "
+        "shoe-last problem, where each component acts on one station's constraints, the persistent "
+        "master's per-constraint rows bound best, and `auto` keeps the master there (and wherever a "
+        "cut pool is passed)."
+    )
+    return "\n".join(textwrap.wrap(text, width=90)) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    import json
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--long-limit", type=float, default=60.0)
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    parser.add_argument("--readme", action="store_true", help="print the README text of the record and stop")
+    args = parser.parse_args(argv)
+    if args.readme:
+        sys.stdout.write(readme_block(json.loads(args.out.read_text())))
+        return 0
+    record: dict[str, Any] = {"load_before": [round(x, 2) for x in os.getloadavg()]}
+    record["root"] = measure_root()
+    print("root", {k: v for k, v in record["root"].items() if k != "rows"}, flush=True)
+    record["curvature"] = measure_curvature()
+    print("curvature", record["curvature"], flush=True)
+    record["long_run"] = measure_long_run(limit=args.long_limit)
+    print("long_run", record["long_run"], flush=True)
+    record["load_after"] = [round(x, 2) for x in os.getloadavg()]
+    write_json(args.out, record)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
