@@ -116,14 +116,17 @@ def readme_block(record: dict[str, Any]) -> str:
     root_gap = (best - c["root_bound"]) / best
     closed = (c["milp_bound"] - c["root_bound"]) / best
     end_gap = long["gap"]
-    boxes = f"{long['boxes']:,d}".replace(",", "\u00a0")  # no line break inside the number
+    boxes = f"{long['boxes']:,d}".replace(",", "\u00a0")
+    # Instances whose root moves by more than a tenth of a point with the tangent rows.
+    improved = sum(1 for row in r["rows"] if row["hull_gap"] - row["tangent_hull_gap"] > 1e-3)  # no line break inside the number
     text = (
         "What limits it now (`python experiments/allocation_limits.py`, "
         "`experiments/results/allocation_limits.json`, load average "
         f"{record['load_before'][0]:.1f}). The hull rows are linear in the variances and must admit "
         f"rank-one covariances, so on their own they sit {lo:.1%}–{hi:.1%} below the optimum at the root "
-        f"of the 10-component × 6-constraint instances; with the converged tangent rows the root is "
-        f"{t_lo:.1%}–{t_hi:.1%} below. The tangent rows are exact where they touch, and the LP with them "
+        f"of the 10-component × 6-constraint instances (median {r['hull_gap_median']:.1%}); with the "
+        f"converged tangent rows the root is {t_lo:.1%}–{t_hi:.1%} below (median "
+        f"{r['tangent_hull_gap_median']:.1%}), {improved} of {len(r['rows'])} instances closer. The tangent rows are exact where they touch, and the LP with them "
         "is the convex relaxation in log-variances: converged at the root of the 40 × 24 instance of "
         f"seed 0 it is {root_gap:.1%} below the best assignment found, and the MILP over the root's "
         f"{c['root_rows']} rows closes only {closed * 100:.1f} points of that. The rest is curvature, "

@@ -234,3 +234,35 @@ def test_time_limited_tangent_run_reports_a_valid_certificate() -> None:
     # The lattice search, given more time, never proves a cost below the tangent bound.
     longer = solve(problem, method="lattice", time_limit=3.0)
     assert res.lower_bound <= longer.cost + 1e-9
+
+
+def test_points_failing_by_less_than_a_row_can_separate_are_still_excluded() -> None:
+    # Targets a hair above an assignment's own probability: the LP's integral optimum
+    # fails by ~5e-8 in log P, inside the LP's feasibility tolerance, so no row can cut it
+    # off; the search must split its up-cone off instead and still prove the optimum.
+    proven = 0
+    for seed in range(20):
+        base = random_problem(seed, n_components=(3, 6), n_grades=(3, 5), n_constraints=(1, 4),
+                              infeasible_fraction=0.0, monotone_costs=True)
+        first = brute_force(base)
+        if first is None:
+            continue
+        value = float(base.min_probability(base.indices_of(first.grades)))
+        problem = base.with_target(min(value * (1.0 + 5e-8), 1.0 - 1e-12))
+        ref = brute_force(problem)
+        got = solve(problem, method="tangent", time_limit=30.0)
+        if ref is None:
+            continue
+        assert got.optimal, f"seed {seed}: not proven ({got.status}, gap {got.gap:.2e})"
+        assert got.cost == pytest.approx(ref.cost, abs=1e-9), f"seed {seed}"
+        proven += 1
+    assert proven >= 10
+
+
+def test_a_limit_shorter_than_the_root_still_returns_a_finite_certified_bound() -> None:
+    problem = random_problem(0, n_parameters=(80, 120), n_components=40, n_grades=(6, 8), n_constraints=24,
+                             monotone_costs=True, infeasible_fraction=0.0)
+    res = solve(problem, method="tangent", time_limit=0.05)
+    assert res.status == "time_limit" and not res.optimal
+    floor = sum(float(np.min(c)) for c in problem.costs)
+    assert floor - 1e-9 <= res.lower_bound <= res.cost and np.isfinite(res.gap)

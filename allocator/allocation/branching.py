@@ -19,7 +19,8 @@ A node is a box ``lo ≤ g ≤ hi`` (grade indices). It is first reduced with th
 probability, as in :mod:`allocator.allocation.lattice` (the box is empty when ``lo``
 fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``), then
 its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
-the box's optimum; one that fails is cut off by its own tangent cut. Otherwise the search
+the box's optimum; one that fails (by less than its tangent row can separate) has its
+up-cone split off as in the lattice search. Otherwise the search
 branches on the fractional component whose LP weights straddle the widest cost range, at
 the mean of its LP grades. Boxes go best bound first, so at a time limit the smallest open bound is a
 certified lower bound.
@@ -38,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from allocator.allocation.lattice import hull_rows, reduce_box
+from allocator.allocation.lattice import _minimal_failing, hull_rows, reduce_box
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.allocation.tangent import TangentCuts
@@ -146,9 +147,13 @@ class _CutLP:
             self.idle = [a for a, ok in zip(self.idle, keep) if ok]
             self.dropped += len(drop)
 
-    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int
-              ) -> tuple[float, np.ndarray, np.ndarray] | None:
-        """LP bound over the box, its optimum and reduced costs; ``None`` when no point of the box meets the rows."""
+    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int, deadline: float = math.inf
+              ) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
+        """LP bound over the box, its optimum and reduced costs; ``None`` when no point of the box meets the rows.
+
+        When HiGHS ends without an optimum the bound is ``-inf`` and there is no optimum.
+        Separation stops at ``deadline`` (a ``time.perf_counter()`` value).
+        """
         g, c = self.flat_grade, self.flat_comp
         upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
         self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
@@ -162,13 +167,13 @@ class _CutLP:
             if status == ms.kInfeasible:
                 return None
             if status != ms.kOptimal:
-                return -math.inf, np.zeros(self.n), np.zeros(self.n)
+                return -math.inf, None, None
             value = float(self.h.getInfo().objective_function_value)
             sol = self.h.getSolution()
             x = np.asarray(sol.col_value).copy()
             reduced = np.asarray(sol.col_dual).copy()
             self._purge()
-            if round_ == rounds:
+            if round_ == rounds or time.perf_counter() >= deadline:
                 break
             found = self._boundary_cuts(x)
             if not found:
@@ -180,6 +185,17 @@ class _CutLP:
     @property
     def rows(self) -> int:
         return len(self.kind)
+
+
+def _push_split(heap: list, tie, value: float, lo: np.ndarray, hi: np.ndarray, j: int, split: int,
+                lo_moved: bool) -> None:
+    """Push the two halves ``g_j ≤ split`` and ``g_j > split`` of a box."""
+    left_hi = hi.copy()
+    left_hi[j] = split
+    right_lo = lo.copy()
+    right_lo[j] = split + 1
+    heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
+    heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
 
 
 def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -252,7 +268,10 @@ def tangent_search(
     # reduction: the reduction depends on lo only, so a child that keeps lo skips it).
     heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
     tie = itertools.count()
-    heap.append((-math.inf, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
+    # Every assignment costs at least the sum of the components' cheapest grades.
+    floor = float(sum(float(np.min(c)) for c in costs))
+    heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
+    deadline = start + time_limit
     nodes = 0
     status = "optimal"
     last_report = start
@@ -276,17 +295,24 @@ def tangent_search(
         if passes(x_cheap[None, :])[0]:
             consider(x_cheap)  # the box's least cost
             continue
-        out = lp.bound(lo, hi, rounds)
+        out = lp.bound(lo, hi, rounds, deadline)
         if out is None:
             continue
         lp_value, x, reduced = out
         value = max(lp_value, bound)
         if close(value):
             continue
+        if x is None:
+            # No LP optimum to branch on: halve the widest range. (It has two grades at
+            # least: with every range a single grade the box is its cheapest point, which
+            # failed, although lo passed.)
+            j = int(np.argmax(hi - lo))
+            _push_split(heap, tie, value, lo, hi, j, int(lo[j] + hi[j]) // 2, False)
+            continue
         # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
         # by at least its reduced cost; grades that would reach the incumbent leave the range
-        # (from its ends, so that it stays a range). A raised lo is checked again by _reduce
-        # in the children.
+        # (from its ends, so that it stays a range). A raised lo is checked again by
+        # reduce_box in the children.
         # The reduced costs belong to the LP's own optimum, not to the inherited bound.
         room = best_cost - lp_value + _LP_TOLERANCE * max(1.0, abs(best_cost))
         lo_moved = False
@@ -304,23 +330,33 @@ def tangent_search(
         spread = _spread(segs, costs)
         fractional = np.flatnonzero(np.array([s.max() < 1.0 - 1e-6 for s in segs]))
         if not len(fractional):
-            if passes(rounded[None, :])[0]:
-                consider(rounded)  # integral LP optimum that passes: the box's optimum
+            if not passes(rounded[None, :])[0]:
+                # Integral but failing, by less than any row can separate: remove its
+                # up-cone combinatorially, as the lattice search does (every passing point
+                # of the box is tighter somewhere than a minimal failing point below it).
+                step = np.array([costs[k][lo[k]] - costs[k][rounded[k]] for k in range(J)])
+                y = _minimal_failing(problem, rounded, lo, np.argsort(step, kind="stable"))
+                first = True
+                for k in np.flatnonzero(y > lo):
+                    child_hi = hi.copy()
+                    child_hi[k] = y[k] - 1
+                    heapq.heappush(heap, (value, next(tie), lo.copy(), child_hi, _NODE_ROUNDS,
+                                          lo_moved or not first))
+                    lo[k] = y[k]
+                    first = False
                 continue
-            # Integral but failing: its tangent cut removes it; solve the box again.
-            heapq.heappush(heap, (value, next(tie), lo, hi, _NODE_ROUNDS + 2, lo_moved))
-            continue
+            consider(rounded)
+            if float(problem.cost(rounded)) <= lp_value + 2.0 * _LP_TOLERANCE * max(1.0, abs(lp_value)):
+                continue  # integral LP optimum that passes: the box's optimum
+            # Integral only to within 1e-6 and dearer than the bound: branch on the
+            # component whose weight is least concentrated.
+            fractional = np.array([int(np.argmin([sg.max() for sg in segs]))])
         if nodes % _REPAIR_EVERY == 1:
             consider(_repair(problem, np.clip(rounded, lo, hi)))
         j = int(fractional[np.argmax(spread[fractional])])
         mean = float(segs[j] @ np.arange(len(segs[j])))
         split = min(max(int(math.floor(mean)), int(lo[j])), int(hi[j]) - 1)
-        left_hi = hi.copy()
-        left_hi[j] = split
-        right_lo = lo.copy()
-        right_lo[j] = split + 1
-        heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
-        heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
+        _push_split(heap, tie, value, lo, hi, j, split, lo_moved)
         now = time.perf_counter()
         if progress is not None and now - last_report >= _REPORT_EVERY:
             last_report = now

@@ -348,9 +348,9 @@ _LATTICE_DENSITY = 0.5
 
 # Components from which ``method="auto"`` takes the LP branch and bound on tangent cuts
 # rather than the lattice search (where the latter would be chosen). Measured in
-# experiments/bench_allocation_scale.py and experiments/allocation_limits.py: on 10
-# components the lattice search's cheap boxes prove faster; from 20 the tangent LP's bound
-# is what matters (every cell proves more instances and leaves a gap 3-9x smaller).
+# experiments/bench_allocation_scale.py: on 10 components the lattice search's cheap boxes
+# prove faster; on 20 and 30 the tangent search proves more instances, and on 20–40 it
+# leaves a worst gap 3–9× smaller at the time limit. 15 lies between the measured sizes.
 _TANGENT_FROM = 15
 
 # Probability evaluations (assignments × constraints) below which ``method="auto"``

@@ -8,7 +8,9 @@ that component ``j`` gives parameter ``k`` at grade ``g`` is its own coordinate 
 **Theorem.** ``u ↦ log P(‖e_i‖ ≤ r)`` is concave.
 
 *Proof.* Let ``D, D'`` be diagonal with entries ``e^u``, ``e^{u'}``; their geometric mean
-``D # D'`` has entries ``e^{(u+u')/2}``. ``Φ(D) = J D Jᵀ`` is a positive linear map, so
+``D # D'`` has entries ``e^{(u+u')/2}``. (The fixed variances are coordinates of ``u`` held
+constant; a concave function stays concave on such a slice, so they need no extra care.)
+``Φ(D) = J D Jᵀ`` is a positive linear map, so
 ``Φ(D # D') ⪯ Φ(D) # Φ(D')`` (Ando 1979), and P falls in the Loewner order (Anderson
 1955): ``P(Φ(D # D')) ≥ P(A # B)`` with ``A = Φ(D)``, ``B = Φ(D')``. For every ``k``,
 ``λ₁(Λᵏ(A # B)) = λ₁(ΛᵏA # ΛᵏB) ≤ (λ₁(ΛᵏA) λ₁(ΛᵏB))^{1/2}`` (the geometric mean is
@@ -146,8 +148,10 @@ class TangentCuts:
         x
             A one-hot vector of an assignment, or a fractional one (an LP point).
         violated_only
-            Return only the cuts that ``x`` itself violates by more than ``tolerance``
-            (in log-probability).
+            Return only the cuts whose tangent point fails by more than ``tolerance`` (in
+            log-probability). The tangent point is ``x``'s own, moved towards the tightest
+            grades when some probability there is below 1e-6; with weight on a grade of
+            variance zero the row then need not be violated by ``x`` itself.
         tolerance
             See ``violated_only``.
 
