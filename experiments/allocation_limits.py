@@ -44,14 +44,8 @@ DEFAULT_OUT = _HERE / "results" / "allocation_limits.json"
 
 
 def _root_bound(problem, incumbent: np.ndarray, tangent: bool) -> float:
-    lp = branching._CutLP(problem, incumbent)
-    if not tangent:
-        # Hull rows only: drop the incumbent's tangent rows and separate none.
-        rows = [k for k, kind in enumerate(lp.kind) if kind == "tangent"]
-        if rows:
-            lp.h.deleteRows(len(rows), np.array(rows, dtype=np.int32) + lp.J)
-            lp.kind = [k for k in lp.kind if k != "tangent"]
-            lp.idle = [0] * len(lp.kind)
+    # Hull rows only: no tangent rows at the incumbent, and none separated.
+    lp = branching._CutLP(problem, incumbent, tangent_rows=tangent)
     out = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=branching._ROOT_ROUNDS if tangent else 0)
     return out[0]
 

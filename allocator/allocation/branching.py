@@ -39,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from allocator.allocation.lattice import _minimal_failing, hull_rows, reduce_box
+from allocator.allocation.lattice import OneHotLP, _minimal_failing, hull_rows, reduce_box
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.allocation.tangent import TangentCuts
@@ -67,25 +67,15 @@ _REPORT_EVERY = 0.5
 _REPAIR_EVERY = 8
 
 
-class _CutLP:
-    """The LP relaxation with hull and tangent rows, re-solved over boxes."""
+class _CutLP(OneHotLP):
+    """The LP relaxation with hull and tangent rows, re-solved over boxes.
 
-    def __init__(self, problem: AllocationProblem, incumbent: np.ndarray) -> None:
-        import highspy
+    ``tangent_rows=False`` keeps the hull rows only (no tangent rows at the incumbent); the
+    separation in :meth:`bound` is then left to ``rounds``.
+    """
 
-        from allocator.allocation import search as _search
-
-        self.hs = highspy
-        self.problem = problem
-        self.n = n = int(problem.offsets[-1])
-        self.cols = np.arange(n, dtype=np.int32)
-        self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
-        self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
-        self.h = h = _search._new_highs()
-        h.addVars(n, np.zeros(n), np.ones(n))
-        h.changeColsCost(n, self.cols, problem.flat_costs.astype(float))
-        J = self.J = problem.n_components
-        h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
+    def __init__(self, problem: AllocationProblem, incumbent: np.ndarray, tangent_rows: bool = True) -> None:
+        self._open(problem)
         self.kind: list[str] = []
         self.idle: list[int] = []
         self.tangent = TangentCuts(problem)
@@ -94,8 +84,9 @@ class _CutLP:
         for row in hull_rows(problem, incumbent):
             self._add(row, 1.0 + _SLACK, "hull")
         self.tight = self.tangent.onehot(problem.tightest())
-        for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
-            self._add(a, b, "tangent")
+        if tangent_rows:
+            for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
+                self._add(a, b, "tangent")
         self.solves = 0
 
     def _add(self, row: np.ndarray, rhs: float, kind: str) -> None:
@@ -154,9 +145,7 @@ class _CutLP:
         When HiGHS ends without an optimum the bound is ``-inf`` and there is no optimum.
         Separation stops at ``deadline`` (a ``time.perf_counter()`` value).
         """
-        g, c = self.flat_grade, self.flat_comp
-        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
-        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        self.restrict(lo, hi)
         ms = self.hs.HighsModelStatus
         x = None
         value = -math.inf

@@ -86,7 +86,35 @@ class _Tables:
         return mins.sum(axis=1) + self.const, mins
 
 
-class _BoxLP:
+class OneHotLP:
+    """A HiGHS LP over the grade one-hot vector (bounds [0, 1], cost, one row per component
+    summing to 1), whose columns outside a box can be fixed to 0."""
+
+    def _open(self, problem: AllocationProblem) -> None:
+        import highspy
+
+        from allocator.allocation import search as _search
+
+        self.hs = highspy
+        self.problem = problem
+        self.n = n = int(problem.offsets[-1])
+        self.cols = np.arange(n, dtype=np.int32)
+        self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
+        self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
+        self.h = h = _search._new_highs()
+        h.addVars(n, np.zeros(n), np.ones(n))
+        h.changeColsCost(n, self.cols, problem.flat_costs.astype(float))
+        J = self.J = problem.n_components
+        h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
+
+    def restrict(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Fix to 0 the columns of grades outside ``lo ≤ g ≤ hi``; free the others."""
+        g, c = self.flat_grade, self.flat_comp
+        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
+        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+
+
+class _BoxLP(OneHotLP):
     """The hull-cut LP relaxation, kept in one HiGHS model and re-solved over boxes.
 
     Rows: one-hot per component and ``tr(W Σ_i) ≤ h(w)`` for the trace and, in the
@@ -101,24 +129,12 @@ class _BoxLP:
         self.ok = False
         if not _search.available():
             return
-        import highspy
-
-        self.hs = highspy
         rows = hull_rows(problem, incumbent)
         if not rows:
             return
-        self.problem = problem
-        self.n = n = int(problem.offsets[-1])
-        self.cols = np.arange(n, dtype=np.int32)
-        self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
-        self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
-        h = self.h = _search._new_highs()
-        inf = highspy.kHighsInf
-        h.addVars(n, np.zeros(n), np.ones(n))
+        self._open(problem)
+        h, inf = self.h, self.hs.kHighsInf
         self.costs = problem.flat_costs.astype(float)
-        h.changeColsCost(n, self.cols, self.costs)
-        J = self.J = problem.n_components
-        h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
         self.A = np.array(rows)
         for row in self.A:
             nz = np.flatnonzero(row)
@@ -128,9 +144,7 @@ class _BoxLP:
 
     def bound(self, lo: np.ndarray, hi: np.ndarray) -> float | None:
         """LP lower bound over the box; ``None`` when no point of the box meets the cuts."""
-        g, c = self.flat_grade, self.flat_comp
-        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
-        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        self.restrict(lo, hi)
         self.h.run()
         self.solves += 1
         status = self.h.getModelStatus()

@@ -70,7 +70,7 @@ class TangentCuts:
 
     def __init__(self, problem: AllocationProblem) -> None:
         self.problem = problem
-        self.n_columns = N = int(problem.offsets[-1])
+        self.n_columns = int(problem.offsets[-1])
         self.component = np.repeat(np.arange(problem.n_components), problem.n_grades)
         variances = np.concatenate(problem.variances, axis=0)  # (N, n)
         governed = np.stack([(v > 0).any(axis=0) for v in problem.variances])  # (J, n)
@@ -90,7 +90,6 @@ class TangentCuts:
         self.n_groups = int(self.group.max()) + 1
         self.log_target = math.log(problem.target)
         self.evaluations = 0
-        del N
 
     # ----------------------------------------------------------------- points
     def onehot(self, indices: np.ndarray) -> np.ndarray:
@@ -129,9 +128,7 @@ class TangentCuts:
         b = cov.shape[0]
         prob = np.asarray(ball_probability(cov.reshape(-1, 3, 3), p.radius)).reshape(b, -1)
         self.evaluations += b
-        logs = np.log(np.maximum(prob, 1e-300))
-        out = np.zeros((b, self.n_groups))
-        np.add.at(out, (slice(None), self.group), logs)
+        out = np.log(np.maximum(p.combine(prob), 1e-300))
         return out[0] if np.asarray(x).ndim == 1 else out
 
     def _gradient(self, vpair: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -166,8 +163,7 @@ class TangentCuts:
         prob, grad = self._gradient(vpair)
         if prob.min() < _SMALLEST_P:
             vpair, prob, grad = self._lift(x)
-        rhs_all = np.bincount(self.group, weights=np.log(np.maximum(prob, 1e-300)),
-                              minlength=self.n_groups) - self.log_target
+        rhs_all = np.log(np.maximum(p.combine(prob), 1e-300)) - self.log_target
         wanted = np.flatnonzero(rhs_all < -tolerance) if violated_only else np.arange(self.n_groups)
         if not len(wanted):
             return []
