@@ -192,6 +192,44 @@ def test_log_values_are_exact_at_assignments_and_batch_like_single_calls() -> No
     assert np.allclose(batch[3], cuts.log_values(xs[3]), atol=1e-15)
 
 
+@pytest.mark.parametrize("grouped", [False, True])
+def test_group_subsets_give_the_rows_and_values_of_the_full_evaluation(grouped: bool) -> None:
+    # The line search evaluates only the groups failing at the LP point; what it gets must be
+    # the full evaluation's entries for those groups, cut rows included.
+    compared = 0
+    for seed in range(12):
+        problem = random_problem(9500 + seed, n_components=(3, 6), n_grades=(3, 6), n_constraints=(3, 6))
+        if grouped:
+            problem = dataclasses.replace(problem, groups=tuple(i // 2 for i in range(problem.n_constraints)))
+        cuts = TangentCuts(problem)
+        rng = np.random.default_rng(seed)
+        xs = rng.random((5, cuts.n_columns))
+        subset = np.sort(rng.choice(cuts.n_groups, size=max(1, cuts.n_groups // 2), replace=False))
+        full = cuts.log_values(xs)
+        assert np.allclose(cuts.log_values(xs, subset), full[:, subset], rtol=0, atol=1e-12)
+        for x in xs:
+            everyone = cuts.cuts(x, violated_only=False)
+            some = cuts.cuts(x, violated_only=False, groups=subset)
+            assert len(some) == len(subset)
+            for (a, b), g in zip(some, subset):
+                a_full, b_full = everyone[g]
+                assert np.allclose(a, a_full, rtol=1e-12, atol=1e-12) and b == pytest.approx(b_full, abs=1e-12)
+                compared += 1
+    assert compared >= 60
+
+
+def test_unchecked_probability_paths_equal_the_checked_ones() -> None:
+    from allocator.prob.gchisq import unchecked_ball_probability, unchecked_ball_probability_gradient
+
+    rng = np.random.default_rng(11)
+    cov = np.concatenate([_spd(rng, 40, 12.0), np.zeros((1, 3, 3)), np.diag([1.0, 0.0, 0.0])[None]])
+    for radius in (0.3, 1.0, 4.0):
+        assert np.array_equal(unchecked_ball_probability(cov, radius), ball_probability(cov, radius))
+        p_fast, g_fast = unchecked_ball_probability_gradient(cov, radius)
+        p_ref, g_ref = ball_probability_gradient(cov, radius)
+        assert np.array_equal(p_fast, p_ref) and np.array_equal(g_fast, g_ref)
+
+
 @pytest.mark.parametrize("name", ["shoe_last", "vmc_3axis", "five_axis", "written"])
 def test_tangent_search_on_machines(name: str) -> None:
     if name == "written":

@@ -58,8 +58,10 @@ _CLOSE = 1e-9
 _VIOLATION = 1e-7
 _ROOT_ROUNDS = 200
 _NODE_ROUNDS = 2
-# Points per batched grid when bracketing the boundary on the segment tightest → LP point.
+# Points per batched grid, and grids, when bracketing the boundary on the segment
+# tightest → LP point (5 or 15 points, or 3 grids of 5, took 2–50 % longer on 20 × 6).
 _LINE_POINTS = 9
+_LINE_GRIDS = 2
 # A tangent row slack for this many consecutive solves is dropped.
 _MAX_IDLE = 40
 _REPORT_EVERY = 0.5
@@ -76,14 +78,16 @@ class _CutLP(OneHotLP):
 
     def __init__(self, problem: AllocationProblem, incumbent: np.ndarray, tangent_rows: bool = True) -> None:
         self._open(problem)
-        self.kind: list[str] = []
-        self.idle: list[int] = []
+        # Per cut row: whether it is a tangent row (only those are dropped), solves slack.
+        self.is_tangent = np.zeros(0, dtype=bool)
+        self.idle = np.zeros(0, dtype=np.int64)
         self.tangent = TangentCuts(problem)
         self.added = {"hull": 0, "tangent": 0}
         self.dropped = 0
         for row in hull_rows(problem, incumbent):
             self._add(row, 1.0 + _SLACK, "hull")
         self.tight = self.tangent.onehot(problem.tightest())
+        self.phi_tight = float((self.tangent.log_values(self.tight) - self.tangent.log_target).min())
         if tangent_rows:
             for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
                 self._add(a, b, "tangent")
@@ -96,47 +100,48 @@ class _CutLP(OneHotLP):
         row, rhs = row / scale, rhs / scale
         nz = np.flatnonzero(row)
         self.h.addRow(-self.hs.kHighsInf, rhs, len(nz), nz.astype(np.int32), row[nz].astype(float))
-        self.kind.append(kind)
-        self.idle.append(0)
+        self.is_tangent = np.append(self.is_tangent, kind == "tangent")
+        self.idle = np.append(self.idle, 0)
         self.added[kind] += 1
 
     def _boundary_cuts(self, x: np.ndarray) -> list[tuple[np.ndarray, float]]:
         """Tangent cuts at the boundary point between the tightest assignment and ``x``."""
         tc = self.tangent
-        values = tc.log_values(x) - tc.log_target
-        if values.min() >= -_VIOLATION:
+        phi_x = tc.log_values(x) - tc.log_target
+        failing = np.flatnonzero(phi_x < 0)
+        if phi_x.min() >= -_VIOLATION:
             return []
-        if tc.log_values(self.tight).min() - tc.log_target <= 0:
+        phi_0 = self.phi_tight
+        if phi_0 <= 0:
             return tc.cuts(x, tolerance=_VIOLATION)
-        # The point (1 − t) tight + t x passes at t = lo and fails at t = hi; two batched
-        # grids of _LINE_POINTS bracket the boundary to 1 / _LINE_POINTS².
-        lo, hi = 0.0, 1.0
-        for _ in range(2):
+        # φ(t) = min over groups of log P − log p at (1 − t) tight + t x is concave in t
+        # (the point's log-variances are linear in t), so it lies above its chord: the
+        # chord's root passes. Groups that pass at x pass along the whole segment, so only
+        # the failing ones are evaluated; two batched grids bracket the boundary.
+        lo, hi = phi_0 / (phi_0 - float(phi_x.min())), 1.0
+        for _ in range(_LINE_GRIDS):
             t = np.linspace(lo, hi, _LINE_POINTS + 2)[1:-1]
             pts = (1.0 - t)[:, None] * self.tight[None, :] + t[:, None] * x[None, :]
-            ok = (tc.log_values(pts) - tc.log_target).min(axis=1) >= 0
+            ok = (tc.log_values(pts, failing) - tc.log_target).min(axis=1) >= 0
             fail = np.flatnonzero(~ok)  # concave along the segment: the passing t are a prefix
             first = int(fail[0]) if len(fail) else len(t)
-            lo, hi = (t[first - 1] if first > 0 else lo), (t[first] if first < len(t) else hi)
+            lo, hi = (float(t[first - 1]) if first > 0 else lo), (float(t[first]) if first < len(t) else hi)
         point = (1.0 - hi) * self.tight + hi * x
         # Cuts of every group active there (the boundary point fails by a hair).
-        return tc.cuts(point, tolerance=0.0) or tc.cuts(x, tolerance=_VIOLATION)
+        return tc.cuts(point, tolerance=0.0, groups=failing) or tc.cuts(x, tolerance=_VIOLATION, groups=failing)
 
     def _purge(self) -> None:
-        sol = self.h.getSolution()
-        dual = np.asarray(sol.row_dual)[self.J:]
-        idle = np.array(self.idle) + 1
-        idle[np.abs(dual) > 1e-12] = 0
-        self.idle = idle.tolist()
-        drop = [k for k, (kind, age) in enumerate(zip(self.kind, self.idle)) if kind == "tangent" and age > _MAX_IDLE]
-        if drop:
-            rows = np.array(drop, dtype=np.int32) + self.J
+        dual = np.asarray(self.h.getSolution().row_dual)[self.J:]
+        idle = np.where(np.abs(dual) > 1e-12, 0, self.idle + 1)
+        drop = np.flatnonzero(self.is_tangent & (idle > _MAX_IDLE))
+        if len(drop):
+            rows = (drop + self.J).astype(np.int32)
             self.h.deleteRows(len(rows), rows)
-            keep = np.ones(len(self.kind), dtype=bool)
+            keep = np.ones(len(idle), dtype=bool)
             keep[drop] = False
-            self.kind = [k for k, ok in zip(self.kind, keep) if ok]
-            self.idle = [a for a, ok in zip(self.idle, keep) if ok]
+            idle, self.is_tangent = idle[keep], self.is_tangent[keep]
             self.dropped += len(drop)
+        self.idle = idle
 
     def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int, deadline: float = math.inf
               ) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
@@ -173,7 +178,7 @@ class _CutLP(OneHotLP):
 
     @property
     def rows(self) -> int:
-        return len(self.kind)
+        return len(self.idle)
 
 
 def _push_split(heap: list, tie, value: float, lo: np.ndarray, hi: np.ndarray, j: int, split: int,

@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from allocator.allocation.problem import AllocationProblem
-from allocator.prob import ball_probability, ball_probability_gradient
+from allocator.prob.gchisq import unchecked_ball_probability, unchecked_ball_probability_gradient
 
 __all__ = ["TangentCuts"]
 
@@ -82,12 +82,16 @@ class TangentCuts:
         self.own = own
         self.pair_variance = var
         self.zero = own & (var <= 0)
+        self.has_zero = bool(self.zero.any())
         self.pair_log = np.where(own & (var > 0), np.log(np.where(var > 0, var, 1.0)), 0.0)
         self.scatter = np.zeros((K, problem.n_parameters))
         self.scatter[np.arange(K), self.pair_parameter] = 1.0
         index = problem._group_index
         self.group = np.arange(problem.n_constraints) if index is None else np.asarray(index)
         self.n_groups = int(self.group.max()) + 1
+        # Constraint → group incidence (m, groups): a group's cut is the sum of its members'.
+        self.members = (self.group[:, None] == np.arange(self.n_groups)[None, :]).astype(float)
+        self.starts = problem.offsets[:-1]
         self.log_target = math.log(problem.target)
         self.evaluations = 0
 
@@ -111,33 +115,55 @@ class TangentCuts:
         total = np.where(total > 0, total, 1.0)
         lam = xs / total[:, self.component]
         out = np.exp(lam @ self.pair_log)
-        zero_used = ((lam > 0).astype(float) @ self.zero) > 0
-        if zero_used.any():
-            out = np.where(zero_used, lam @ self.pair_variance, out)
+        if self.has_zero:
+            zero_used = ((lam > 0).astype(float) @ self.zero) > 0
+            if zero_used.any():
+                out = np.where(zero_used, lam @ self.pair_variance, out)
         return out[0] if np.asarray(x).ndim == 1 else out
 
-    def _covariances(self, vpair: np.ndarray) -> np.ndarray:
+    def _covariances(self, vpair: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         p = self.problem
+        jac = p.jacobians if rows is None else p.jacobians[rows]
         total = np.atleast_2d(vpair) @ self.scatter + p.fixed_variance  # (b, n)
-        return np.einsum("irk,bk,isk->birs", p.jacobians, total, p.jacobians)
+        return np.einsum("irk,bk,isk->birs", jac, total, jac)
 
-    def log_values(self, x: np.ndarray) -> np.ndarray:
-        """``Σ log P_i`` per group at the point of ``x`` (exact at one-hot vectors); batches ``(b, N)``."""
-        p = self.problem
-        cov = self._covariances(self.point_variances(np.atleast_2d(x)))
+    def _rows(self, groups: np.ndarray | None) -> np.ndarray | None:
+        """The constraints of ``groups`` (all when None)."""
+        if groups is None or self.problem._group_index is None:
+            return groups
+        return np.flatnonzero(self.members[:, groups].any(axis=1))
+
+    def _combine(self, prob: np.ndarray, rows: np.ndarray | None, groups: np.ndarray | None) -> np.ndarray:
+        """``log`` of the group products ``(..., groups)`` of probabilities ``(..., rows)``."""
+        if rows is None:
+            values = self.problem.combine(prob)
+        elif self.problem._group_index is None:
+            values = prob
+        else:
+            member = self.group[rows]
+            values = np.stack([prob[..., member == g].prod(axis=-1) for g in groups], axis=-1)
+        return np.log(np.maximum(values, 1e-300))
+
+    def log_values(self, x: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+        """``Σ log P_i`` per group at the point of ``x`` (exact at one-hot vectors); batches ``(b, N)``.
+
+        ``groups`` (indices) restricts the evaluation to those groups, in that order.
+        """
+        rows = self._rows(groups)
+        cov = self._covariances(self.point_variances(np.atleast_2d(x)), rows)
         b = cov.shape[0]
-        prob = np.asarray(ball_probability(cov.reshape(-1, 3, 3), p.radius)).reshape(b, -1)
+        prob = unchecked_ball_probability(cov.reshape(-1, 3, 3), self.problem.radius).reshape(b, -1)
         self.evaluations += b
-        out = np.log(np.maximum(p.combine(prob), 1e-300))
+        out = self._combine(prob, rows, groups)
         return out[0] if np.asarray(x).ndim == 1 else out
 
-    def _gradient(self, vpair: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _gradient(self, vpair: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         self.evaluations += 1
-        return ball_probability_gradient(self._covariances(vpair)[0], self.problem.radius)
+        return unchecked_ball_probability_gradient(self._covariances(vpair, rows)[0], self.problem.radius)
 
     # ------------------------------------------------------------------- cuts
-    def cuts(self, x: np.ndarray, *, violated_only: bool = True, tolerance: float = 0.0
-             ) -> list[tuple[np.ndarray, float]]:
+    def cuts(self, x: np.ndarray, *, violated_only: bool = True, tolerance: float = 0.0,
+             groups: np.ndarray | None = None) -> list[tuple[np.ndarray, float]]:
         """Tangent cuts ``a·x ≤ b`` at the point of ``x``, one per group.
 
         Parameters
@@ -151,6 +177,10 @@ class TangentCuts:
             variance zero the row then need not be violated by ``x`` itself.
         tolerance
             See ``violated_only``.
+        groups
+            Consider only these groups (indices); default all. A group that passes at both
+            ends of a segment passes along it (concavity), so a line search between a
+            passing point and ``x`` needs only the groups that fail at ``x``.
 
         Returns
         -------
@@ -159,38 +189,40 @@ class TangentCuts:
             target satisfies every returned row.
         """
         p = self.problem
+        rows = self._rows(groups)
         vpair = self.point_variances(x)
-        prob, grad = self._gradient(vpair)
+        prob, grad = self._gradient(vpair, rows)
         if prob.min() < _SMALLEST_P:
             vpair, prob, grad = self._lift(x)
-        rhs_all = np.log(np.maximum(p.combine(prob), 1e-300)) - self.log_target
-        wanted = np.flatnonzero(rhs_all < -tolerance) if violated_only else np.arange(self.n_groups)
-        if not len(wanted):
+            rows = groups = None
+        jac = p.jacobians if rows is None else p.jacobians[rows]
+        members = self.members if rows is None else self.members[rows]
+        rhs_all = self._combine(prob, rows, groups) - self.log_target
+        label = np.arange(self.n_groups) if groups is None else np.asarray(groups)
+        pick = np.flatnonzero(rhs_all < -tolerance) if violated_only else np.arange(len(label))
+        if not len(pick):
             return []
+        wanted = label[pick]
         # −∂ log P_i / ∂u_jk = −v̄_jk j_ikᵀ G_i j_ik / P_i ≥ 0 (G is negative semi-definite).
-        s = -np.einsum("irk,irs,isk->ik", p.jacobians, grad, p.jacobians) / prob[:, None]  # (m, n)
+        s = -np.einsum("irk,irs,isk->ik", jac, grad, jac) / prob[:, None]  # (rows, n)
         s = np.maximum(s, 0.0)[:, self.pair_parameter]  # (m, K)
         live = self.own & (vpair[None, :] > 0)
         with np.errstate(divide="ignore"):
             log_vb = np.log(vpair)
         finite = live & ~self.zero
         weight = np.where(finite, vpair[None, :] * (self.pair_log - np.where(vpair > 0, log_vb, 0.0)[None, :]), 0.0)
-        coeff = weight @ s.T  # (N, m)
-        infinite = ((live & self.zero).astype(float) @ (s.T > 0)) > 0  # (N, m)
-        out = []
-        for g in wanted:
-            members = self.group == g
-            a = coeff[:, members].sum(axis=1)
-            inf = infinite[:, members].any(axis=1)
-            out.append(self._finish(a, inf, float(rhs_all[g])))
-        return out
+        coeff = weight @ (s.T @ members[:, wanted])  # (N, wanted groups)
+        if self.has_zero:
+            infinite = ((live & self.zero).astype(float) @ ((s.T > 0) @ members[:, wanted])) > 0
+        else:
+            infinite = np.zeros(coeff.shape, dtype=bool)
+        return [self._finish(coeff[:, k], infinite[:, k], float(rhs_all[q])) for k, q in enumerate(pick)]
 
     def _finish(self, a: np.ndarray, inf: np.ndarray, rhs: float) -> tuple[np.ndarray, float]:
         """Replace the ``−∞`` coefficients by finite ones that keep the row valid; add the slack."""
         offs = self.problem.offsets
         J = self.problem.n_components
-        top = np.array([a[offs[j]:offs[j + 1]][~inf[offs[j]:offs[j + 1]]].max(initial=-np.inf)
-                        for j in range(J)])
+        top = np.maximum.reduceat(np.where(inf, -np.inf, a), self.starts)
         top = np.where(np.isfinite(top), top, 0.0)
         if inf.any():
             a = a.copy()

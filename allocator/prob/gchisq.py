@@ -266,6 +266,10 @@ def ball_probability_gradient(cov: object, radius: float) -> tuple[np.ndarray, n
         raise AllocatorError(f"{func}: cov has shape {s.shape}; allowed: (m, d, d) with d >= 1")
     r = float(_radii(float(radius), s.shape[0], func))
     _eigenvalues_stack(s, func)  # the same checks as ball_probability
+    return _gradient_of(s, r, func)
+
+
+def _gradient_of(s: np.ndarray, r: float, func: str) -> tuple[np.ndarray, np.ndarray]:
     lam, vec = np.linalg.eigh(s)
     lam = np.maximum(lam, 0.0)
     x = r * r
@@ -274,6 +278,23 @@ def ball_probability_gradient(cov: object, radius: float) -> tuple[np.ndarray, n
     value, grad_u = _contour_sum_gradient((2.0 / x) * lam)
     d_lam = (2.0 / x) * grad_u
     return value, np.einsum("mik,mk,mjk->mij", vec, d_lam, vec)
+
+
+def unchecked_ball_probability(cov: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`ball_probability` of a float stack ``(m, d, d)`` and a float radius > 0, without the input checks.
+
+    For covariances the caller has built as sums ``J D Jᵀ`` with ``D ≥ 0`` (finite,
+    symmetric and positive semi-definite by construction), in loops where the checks
+    cost more than the contour sum. Round-off negative eigenvalues are set to zero.
+    """
+    lam = np.maximum(np.linalg.eigvalsh(cov), 0.0)
+    return _cdf_checked(lam, np.full(lam.shape[0], radius * radius))
+
+
+def unchecked_ball_probability_gradient(cov: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ball_probability_gradient` without the input checks, for covariances as in
+    :func:`unchecked_ball_probability` (one eigendecomposition instead of two)."""
+    return _gradient_of(cov, float(radius), "ball_probability_gradient")
 
 
 def _radii(radius: object, m: int | None, func: str) -> np.ndarray:
