@@ -41,12 +41,15 @@ from allocator.report.io import write_json  # noqa: E402
 from bench_allocation_scale import scaling_instance  # noqa: E402
 
 DEFAULT_OUT = _HERE / "results" / "allocation_limits.json"
+# Separation rounds for a converged root (the bound moves by < 1e-5 relative after ~160
+# on these instances); the search itself stops its root earlier.
+_CONVERGED = 200
 
 
 def _root_bound(problem, incumbent: np.ndarray, tangent: bool) -> float:
     # Hull rows only: no tangent rows at the incumbent, and none separated.
     lp = branching._CutLP(problem, incumbent, tangent_rows=tangent)
-    out = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=branching._ROOT_ROUNDS if tangent else 0)
+    out = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED if tangent else 0)
     return out[0]
 
 
@@ -75,7 +78,7 @@ def measure_curvature(seed: int = 0, milp_limit: float = 120.0) -> dict[str, Any
     cheapest = np.array([int(np.argmin(c)) for c in problem.costs])
     incumbent = _repair(problem, cheapest)
     lp = branching._CutLP(problem, incumbent)
-    root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=branching._ROOT_ROUNDS)
+    root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
     h = lp.h
     h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
     h.setOptionValue("time_limit", milp_limit)

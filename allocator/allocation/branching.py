@@ -55,8 +55,10 @@ _SLACK = 1e-9
 # A bound within this (relative) of the incumbent closes a box.
 _CLOSE = 1e-9
 # Separation: violations below this (log P) are left; rounds at the root and per box.
+# (A root of 30 rounds left 20 × 6 proofs as fast as 200 and the easy ones 2× faster: the
+# boxes separate what the root leaves.)
 _VIOLATION = 1e-7
-_ROOT_ROUNDS = 200
+_ROOT_ROUNDS = 30
 _NODE_ROUNDS = 2
 # Points per batched grid, and grids, when bracketing the boundary on the segment
 # tightest → LP point (5 or 15 points, or 3 grids of 5, took 2–50 % longer on 20 × 6).
