@@ -6,7 +6,9 @@ the certificate (``optimal``, or the lower bound and gap at the time limit). In 
 table "after" is ``solve``'s default (``method="auto"``: on these instances the lattice
 branch and bound below 15 components, the LP branch and bound on tangent cuts from 15) and
 "before" the lattice branch and bound alone (``method="lattice"``, the previous default), on
-the same seeds in the same process, one instance after the other.
+the same seeds in the same process, one instance after the other. Each scaling run starts
+without the hull table of its target (a cache that the side run first would otherwise fill
+for the other), so both sides pay the same per-instance set-up.
 
 Sections:
 
@@ -72,7 +74,11 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def _run(problem, method: str, time_limit: float) -> dict[str, Any]:
+def _run(problem, method: str, time_limit: float, cold: bool = False) -> dict[str, Any]:
+    if cold:
+        from allocator.allocation import hull
+
+        hull._table.cache_clear()
     t0 = time.perf_counter()
     try:
         res = solve(problem, method=method, time_limit=time_limit)
@@ -111,7 +117,7 @@ def bench_scaling(quick: bool, time_limit: float, before_limit: float) -> dict[s
             key = f"{n_comp}x{m}"
             for side, method, limit in (("before", "lattice", before_limit), ("after", "auto", time_limit)):
                 load = _load()
-                runs = [_run(scaling_instance(s, n_comp, m), method, limit) for s in range(seeds)]
+                runs = [_run(scaling_instance(s, n_comp, m), method, limit, cold=True) for s in range(seeds)]
                 out[side][key] = {**_summary(runs, limit), "load_before": load}
                 row = out[side][key]
                 print(f"{side:6s} {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
