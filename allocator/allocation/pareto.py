@@ -232,7 +232,9 @@ def best_probability_within_budget(
     p_min = float(problem.min_probability(problem.loosest()))
     p_max = float(problem.min_probability(problem.tightest()))
     # Every assignment reaches the loosest one's probability, so this is the cheapest overall.
-    best = solve_at(p_min)
+    # (A hair below it: the loosest assignment's own P, evaluated again inside the search,
+    # may come out an ulp lower on another machine's floating-point kernels.)
+    best = solve_at(p_min * (1.0 - 1e-12))
     if best is None or best.cost > budget + fits_tol:
         least = best.cost if best is not None else math.nan
         raise InfeasibleError(

@@ -146,6 +146,9 @@ CRITICAL_DEFAULTS = {"length": 6, "angle": 24, "budget": 1200}
 """Default starting design of :func:`critical_pose`: 6 poses per length, 24 per full turn,
 at most 1200 poses per station (6 × 6 × 24 on the reference machine; scrambled Sobol points
 plus the box corners when no tensor grid fits; see :mod:`allocator.analysis.designs`)."""
+# Probabilities closer than this are one value when the critical pose is chosen (absolute;
+# the exact P is good to ~1e-12, so nothing this close can be told apart anyway).
+_TIE = 1e-12
 
 
 def _grid(machine: Machine, grid=None, *, seed: int = 0) -> tuple[np.ndarray, "PointDesign"]:
@@ -219,7 +222,10 @@ def critical_pose(
             return float(ball_probability(_sandwich(jac, var, corr), radius))
 
         values = probabilities_on_poses(machine, assignment, st, poses, radius)
-        order = np.argsort(values)[:refine]
+        # Symmetric poses (c and 180° − c, say) tie up to the last bits, which differ between
+        # machines' floating-point kernels: values within _TIE count as equal, and the first
+        # in the design's order wins, so that every machine reports the same pose.
+        order = np.lexsort((np.arange(len(values)), np.round(values / _TIE)))[:refine]
         st_best = (float(values[order[0]]), poses[order[0]])
         scale = np.maximum(bounds[:, 1] - bounds[:, 0], 1e-9)
         for i in order:
@@ -229,10 +235,10 @@ def critical_pose(
             )
             q = bounds[:, 0] + np.clip(res.x, 0, 1) * scale
             val = p_at(q)
-            if val < st_best[0]:
+            if val < st_best[0] - _TIE:
                 st_best = (val, q)
         per_station[st.name] = {"pose": machine.pose_mapping(st_best[1]), "probability": st_best[0]}
-        if best is None or st_best[0] < best[0]:
+        if best is None or st_best[0] < best[0] - _TIE:
             best = (st_best[0], st.name, st_best[1])
     assert best is not None  # chosen is never empty: a machine has at least one station
     return CriticalPose(best[1], machine.pose_mapping(best[2]), best[0], radius, assignment, per_station,
