@@ -284,6 +284,34 @@ def test_allocate_in_process(capsys: pytest.CaptureFixture, shoe_last: Machine) 
     assert data["monte_carlo"]["samples"] == 20000
 
 
+def test_allocate_method_option_runs_that_search_and_finds_the_same_least_cost(capsys: pytest.CaptureFixture) -> None:
+    from allocator.allocation.exact import METHODS
+    from allocator.cli.allocation_cmd import SEARCH_METHODS
+
+    assert SEARCH_METHODS == METHODS  # the parser's copy of solve's methods
+    argv = ("allocate", "vmc_3axis", "--target", "0.667", "--samples", "0", "--json")
+    rc, out, err = run(capsys, *argv)
+    assert rc == 0, err
+    default = json.loads(out)
+    for method, solver in (("tangent", "tangent-bb"), ("lattice", "lattice-bb"), ("highspy", "HIGHS-persistent")):
+        rc, out, err = run(capsys, *argv, "--method", method)
+        assert rc == 0, err
+        data = json.loads(out)
+        assert data["allocation"]["solver"].startswith(solver), (method, data["allocation"]["solver"])
+        assert data["optimal"] is True and data["cost"] == pytest.approx(default["cost"], rel=1e-12)
+    rc, out, err = run(capsys, *argv, "--method", "fastest")
+    assert rc == 2 and out == ""
+    assert "--method" in err and "'fastest'" in err and "tangent" in err
+
+
+def test_allocate_refuses_an_unknown_method_before_searching(shoe_last: Machine) -> None:
+    from allocator.allocation import design
+    from allocator.errors import AllocatorError
+
+    with pytest.raises(AllocatorError, match=r"method = 'fastest'; allowed: auto, .*tangent"):
+        design.allocate(shoe_last, method="fastest", mc_samples=0)
+
+
 # -- bad input ---------------------------------------------------------------------------
 
 @pytest.fixture

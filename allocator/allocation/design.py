@@ -18,6 +18,7 @@ import numpy as np
 from allocator.synthesis import montecarlo
 from allocator import synthesis
 from allocator.allocation import AllocationProblem, AllocationResult, relax, solve
+from allocator.allocation.exact import METHODS
 from allocator.allocation import correlated
 from allocator.allocation.search import SearchPool
 from allocator.errors import AllocatorError
@@ -261,6 +262,7 @@ def allocate(
     certify: bool = False,
     certify_boxes: int = 200_000,
     yield_target: float | None = None,
+    method: str = "auto",
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -302,6 +304,11 @@ def allocate(
         at those poses and at any single pose. Each round adds one group: the worst poses
         of the last grades. The result reports the Monte Carlo yield at those poses and the
         extra cost over the per-station optimum (every station ``P ≥ yield_target``).
+    method
+        Search of every exact solve: :func:`allocator.allocation.solve`'s ``method``. The
+        default keeps the persistent HiGHS master, whose cuts carry over between pose
+        rounds; ``"tangent"`` or ``"lattice"`` start each round afresh, and prove large
+        problems where every component acts on most constraints sooner.
 
     Notes
     -----
@@ -322,9 +329,12 @@ def allocate(
     start = time.perf_counter()
     theta = None if angle_limit is None else check_angle_limit(angle_limit)
     reference = reference or next(iter(machine.schemes))
+    if method not in METHODS:
+        raise AllocatorError(f"allocate: method = {method!r}; allowed: {', '.join(METHODS)}")
     if yield_target is not None:
         return _allocate_yield(machine, yield_target=yield_target, radius=radius, stations=stations, grades=grades,
-                               reference=reference, solver=solver, time_limit=time_limit, mc_samples=mc_samples,
+                               reference=reference, solver=solver, method=method, time_limit=time_limit,
+                               mc_samples=mc_samples,
                                seed=seed, with_relaxation=with_relaxation, max_rounds=max_rounds, grid=grid,
                                progress=progress, refused={"poses": poses, "angle_limit": angle_limit,
                                                            "certify": certify or None})
@@ -367,7 +377,7 @@ def allocate(
         problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                                 angle_limit=theta)
         step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
-        result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
+        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step)
         exact_time += result.solve_time_s
         if not how.exact:
             # The surrogate's optimum is feasible for the true P; loosen what it over-tightened.
@@ -498,7 +508,7 @@ def yield_bound(
 
 
 def _allocate_yield(machine: Machine, *, yield_target: float, radius: float, stations, grades, reference: str,
-                    solver: str, time_limit: float, mc_samples: int, seed: int, with_relaxation: bool,
+                    solver: str, method: str, time_limit: float, mc_samples: int, seed: int, with_relaxation: bool,
                     max_rounds: int, grid: Any, progress, refused: Mapping[str, Any]) -> Design:
     """:func:`allocate` with ``yield_target``: one group of stations per round, joined by their product."""
     start = time.perf_counter()
@@ -518,7 +528,7 @@ def _allocate_yield(machine: Machine, *, yield_target: float, radius: float, sta
         rounds += 1
         problem = build_problem(machine, constraints, target=yield_target, radius=radius, grades=grades, groups=labels)
         step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
-        result = solve(problem, solver=solver, time_limit=time_limit, pool=pool, progress=step)
+        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step)
         exact_time += result.solve_time_s
         got = yield_bound(machine, result.grades, radius=radius, stations=chosen, grid=grid)
         if got["bound"] >= yield_target - 1e-12 or rounds >= max_rounds:

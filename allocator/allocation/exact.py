@@ -40,7 +40,7 @@ from allocator.allocation.solvers import Status, solver_chain
 from allocator.errors import InfeasibleError, SolverError
 from allocator.prob import necessary_variance_bound
 
-__all__ = ["solve", "CutPool", "infeasibility_error"]
+__all__ = ["solve", "CutPool", "infeasibility_error", "METHODS"]
 
 # Quasi-random directions on the upper unit hemisphere (uᵀΣu is even in u):
 # a Fibonacci lattice, fixed so that results do not depend on any seed. Few: every
@@ -321,7 +321,8 @@ def _solve(
                 counts["eigen"] += 1
 
 
-_METHODS = ("auto", "highspy", "solutions", "lattice", "tangent", "cvxpy")
+# The searches `solve` can run (its `method`).
+METHODS = ("auto", "highspy", "solutions", "lattice", "tangent", "cvxpy")
 
 
 def _prefer_lattice(problem: AllocationProblem, pool: object | None) -> bool:
@@ -424,8 +425,8 @@ def solve(
     """
     from allocator.allocation import search
 
-    if method not in _METHODS:
-        raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in _METHODS)}")
+    if method not in METHODS:
+        raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
     use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:

@@ -24,6 +24,9 @@ synthesis = _lazy_module("allocator.synthesis")
 orientation = _lazy_module("allocator.synthesis.orientation")
 best_probability_within_budget = _lazy_function("allocator.allocation", "best_probability_within_budget")
 pareto_front = _lazy_function("allocator.allocation", "pareto_front")
+# `solve`'s methods (allocator.allocation.exact.METHODS, which imports cvxpy: the parser
+# stays light with its own copy; a test holds the two equal).
+SEARCH_METHODS = ("auto", "highspy", "solutions", "lattice", "tangent", "cvxpy")
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -59,6 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--yield-target", type=float, metavar="P",
                    help="instead of --target per station: least-cost grades whose machine-yield bound, the product of "
                    "every chosen station's P at its worst pose (Gaussian correlation inequality), is >= P")
+    p.add_argument("--method", choices=SEARCH_METHODS, default="auto",
+                   help="exact search (default auto: the persistent HiGHS master, whose cuts carry over between pose "
+                   "rounds; tangent or lattice: the branch and bound searches, each round afresh, which prove large "
+                   "problems sooner where every component acts on most constraints)")
     _add_common(p)
     p.set_defaults(func=run_allocate)
 
@@ -108,8 +115,8 @@ def run_allocate(args: argparse.Namespace) -> int:
     args.progress_line("exact least-cost search")
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=stations, poses=poses,
-        robust=args.robust, reference=args.reference, solver=args.solver, time_limit=args.time_limit,
-        mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta,
+        robust=args.robust, reference=args.reference, solver=args.solver, method=args.method,
+        time_limit=args.time_limit, mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta,
         progress=args.progress_line.search("allocate"), certify=args.certify,
     )
     res.comparisons = design.compare_schemes(machine, res, args.radius, grid)
@@ -126,7 +133,7 @@ def run_allocate(args: argparse.Namespace) -> int:
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
         + ", ".join(f"{k}={v:.4g}" for k, v in res.critical.pose.items()),
-        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.iterations} MILP solves, {a.nodes} nodes, {_cuts_text(a.cuts)}, {len(res.constraints)} poses, "
+        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.solver}, {a.iterations} solves, {a.nodes} nodes, {_cuts_text(a.cuts)}, {len(res.constraints)} poses, "
         f"{res.exact_time_s:.2f} s exact search over {res.pose_rounds} pose round(s), {res.solve_time_s:.2f} s in all)",
     ]
     if theta is not None:
@@ -174,8 +181,8 @@ def _run_yield(args: argparse.Namespace, machine, grid, theta) -> int:
     res = design.allocate(
         machine, yield_target=args.yield_target, radius=args.radius,
         stations=[machine.station(s).name for s in args.station] if args.station else None,
-        reference=args.reference, solver=args.solver, time_limit=args.time_limit, mc_samples=args.samples,
-        seed=args.seed, grid=grid, progress=args.progress_line.search("allocate --yield-target"),
+        reference=args.reference, solver=args.solver, method=args.method, time_limit=args.time_limit,
+        mc_samples=args.samples, seed=args.seed, grid=grid, progress=args.progress_line.search("allocate --yield-target"),
     )
     y = res.machine_yield
     ps = y["per_station_optimum"]
