@@ -1,6 +1,6 @@
 """What limits the exact allocation: how far each relaxation sits below the optimum, and why.
 
-Three measurements on the scaling benchmark's instances (``bench_allocation_scale.py``):
+Five measurements on the scaling benchmark's instances (``bench_allocation_scale.py``):
 
 * ``root``: on the 10-component × 6-constraint seeds, where every instance is proven, the
   root LP bound with hull rows only, and with hull and converged tangent rows, as a gap
@@ -11,6 +11,11 @@ Three measurements on the scaling benchmark's instances (``bench_allocation_scal
   feasible set (rows are needed near each candidate), not integrality.
 * ``long_run``: the tangent branch and bound on that instance for a longer limit: the bound
   at the end, boxes and gap.
+* ``mixing``: on the 20 × 6 instance of seed 0, the converged root LP against the proven
+  optimum, and how its one-hot weights mix grades: components with weight on two grades
+  or more apart skip the grades between (their cost is not convex in the log-variance).
+* ``rounds``: the tangent branch and bound on 20 × 6 seeds with 2 separation rounds per box
+  (the search's) and with 25 (each box's rows near convergence): boxes against seconds.
 
 Usage::
 
@@ -104,6 +109,39 @@ def measure_long_run(seed: int = 0, limit: float = 60.0) -> dict[str, Any]:
             "boxes": res.nodes, "optimal": res.optimal}
 
 
+def measure_mixing(seed: int = 0) -> dict[str, Any]:
+    problem = scaling_instance(seed, 20, 6)
+    best = solve(problem, method="tangent", time_limit=300.0)
+    start = _repair(problem, problem.indices_of(best.grades))
+    lp = branching._CutLP(problem, start)
+    root, x, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
+    mixes = []
+    for j in range(problem.n_components):
+        seg = x[problem.offsets[j]:problem.offsets[j + 1]]
+        used = np.flatnonzero(seg > 1e-6)
+        if len(used) > 1:
+            mixes.append({"component": problem.components[j], "weights": {int(g): float(seg[g]) for g in used},
+                          "span": int(used[-1] - used[0])})
+    return {"instance": f"20 components x 6 constraints, seed {seed}", "optimum": best.cost, "optimal": best.optimal,
+            "root_bound": root, "root_gap": (best.cost - root) / best.cost, "fractional": len(mixes),
+            "skipping": sum(1 for m in mixes if m["span"] >= 2), "mixes": mixes}
+
+
+def measure_rounds(seeds: tuple[int, ...] = (0, 2), rounds: tuple[int, ...] = (2, 25)) -> dict[str, Any]:
+    rows = []
+    kept = branching._NODE_ROUNDS
+    try:
+        for k in rounds:
+            branching._NODE_ROUNDS = k
+            for seed in seeds:
+                res = solve(scaling_instance(seed, 20, 6), method="tangent", time_limit=300.0)
+                rows.append({"seed": seed, "rounds": k, "boxes": res.nodes, "seconds": res.solve_time_s,
+                             "optimal": res.optimal, "lp_solves": res.iterations})
+    finally:
+        branching._NODE_ROUNDS = kept
+    return {"instances": "20 components x 6 constraints", "search_rounds": kept, "rows": rows}
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's paragraph on what limits the exact allocation, every number from ``record``."""
     r, c, long = record["root"], record["curvature"], record["long_run"]
@@ -138,6 +176,29 @@ def readme_block(record: dict[str, Any]) -> str:
         "master's per-constraint rows bound best, and `auto` keeps the master there (and wherever a "
         "cut pool is passed)."
     )
+    if "mixing" in record and "rounds" in record:
+        mx, rd = record["mixing"], record["rounds"]
+        wide = max(mx["mixes"], key=lambda m: m["span"])
+        (g_lo, w_lo), (g_hi, w_hi) = min(wide["weights"].items()), max(wide["weights"].items())
+        by = {(row["seed"], row["rounds"]): row for row in rd["rows"]}
+        seeds = sorted({row["seed"] for row in rd["rows"]})
+        few, many = rd["search_rounds"], max(row["rounds"] for row in rd["rows"])
+
+        def pair(key: str, k: int, fmt: str) -> str:
+            return " and ".join(format(by[(s_, k)][key], fmt).replace(",", "\u00a0") for s_ in seeds)
+
+        text += (
+            " On 20 components the one-hot relaxation itself is weak: at the root of the 20 × 6 instance of seed "
+            f"{mx['instance'].rsplit(' ', 1)[-1]} the converged LP sits {mx['root_gap']:.1%} below the "
+            f"optimum, with {mx['fractional']} of 20 components fractional and {mx['skipping']} of them mixing "
+            f"grades two or more apart ({wide['component']}: {w_lo:.2f} of grade index {g_lo} and "
+            f"{w_hi:.2f} of {g_hi}): the cost ladders are not convex in the log-variance, so the one-hot "
+            "relaxation skips grades, and branching has to undo that component by component. Converging every box's rows "
+            f"({many} separation rounds per box instead of {few}) cuts the boxes of seeds "
+            f"{' and '.join(map(str, seeds))} from {pair('boxes', few, ',d')} to {pair('boxes', many, ',d')}, "
+            f"but takes {pair('seconds', many, '.0f')} s against {pair('seconds', few, '.0f')} s: each box "
+            "costs its separation rounds more than the boxes they save."
+        )
     return "\n".join(textwrap.wrap(text, width=90)) + "\n"
 
 
@@ -159,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     print("curvature", record["curvature"], flush=True)
     record["long_run"] = measure_long_run(limit=args.long_limit)
     print("long_run", record["long_run"], flush=True)
+    record["mixing"] = measure_mixing()
+    print("mixing", {k: v for k, v in record["mixing"].items() if k != "mixes"}, flush=True)
+    record["rounds"] = measure_rounds()
+    print("rounds", record["rounds"], flush=True)
     record["load_after"] = [round(x, 2) for x in os.getloadavg()]
     write_json(args.out, record)
     return 0
