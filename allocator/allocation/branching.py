@@ -55,8 +55,8 @@ _SLACK = 1e-9
 # A bound within this (relative) of the incumbent closes a box.
 _CLOSE = 1e-9
 # Separation: violations below this (log P) are left; rounds at the root and per box.
-# (A root of 30 rounds left 20 × 6 proofs as fast as 200 and the easy ones 2× faster: the
-# boxes separate what the root leaves.)
+# (On 20 × 6 a root of 30 rounds proved the hard seeds as fast as 200 and 11 easy ones in
+# 12.2 s against 15.6 s, single ones up to 3× faster: the boxes separate what the root leaves.)
 _VIOLATION = 1e-7
 _ROOT_ROUNDS = 30
 _NODE_ROUNDS = 2
