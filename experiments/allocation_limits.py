@@ -122,7 +122,8 @@ def measure_mixing(seed: int = 0) -> dict[str, Any]:
         if len(used) > 1:
             mixes.append({"component": problem.components[j], "weights": {int(g): float(seg[g]) for g in used},
                           "span": int(used[-1] - used[0])})
-    return {"instance": f"20 components x 6 constraints, seed {seed}", "optimum": best.cost, "optimal": best.optimal,
+    return {"instance": f"20 components x 6 constraints, seed {seed}", "seed": seed,
+            "components": problem.n_components, "optimum": best.cost, "optimal": best.optimal,
             "root_bound": root, "root_gap": (best.cost - root) / best.cost, "fractional": len(mixes),
             "skipping": sum(1 for m in mixes if m["span"] >= 2), "mixes": mixes}
 
@@ -189,8 +190,8 @@ def readme_block(record: dict[str, Any]) -> str:
 
         text += (
             " On 20 components the one-hot relaxation itself is weak: at the root of the 20 × 6 instance of seed "
-            f"{mx['instance'].rsplit(' ', 1)[-1]} the converged LP sits {mx['root_gap']:.1%} below the "
-            f"optimum, with {mx['fractional']} of 20 components fractional and {mx['skipping']} of them mixing "
+            f"{mx['seed']} the converged LP sits {mx['root_gap']:.1%} below the "
+            f"optimum, with {mx['fractional']} of {mx['components']} components fractional and {mx['skipping']} of them mixing "
             f"grades two or more apart ({wide['component']}: {w_lo:.2f} of grade index {g_lo} and "
             f"{w_hi:.2f} of {g_hi}): the cost ladders are not convex in the log-variance, so the one-hot "
             "relaxation skips grades, and branching has to undo that component by component. Converging every box's rows "
