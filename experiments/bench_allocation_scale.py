@@ -6,9 +6,11 @@ the certificate (``optimal``, or the lower bound and gap at the time limit). In 
 table "after" is ``solve``'s default (``method="auto"``: on these instances the lattice
 branch and bound below 15 components, the LP branch and bound on tangent cuts from 15) and
 "before" the lattice branch and bound alone (``method="lattice"``, the previous default), on
-the same seeds in the same process, one instance after the other. Each scaling run starts
-without the hull table of its target (a cache that the side run first would otherwise fill
-for the other), so both sides pay the same per-instance set-up.
+the same seeds in the same process, one instance after the other. Both sides read the
+hull bounds of targets from 0.01 up from the shipped table (``allocator/data/hull_bounds.csv``);
+a target below 0.01 has its table computed, and each scaling run starts without such a
+computed table (a cache that the side run first would otherwise fill for the other), so
+both sides pay the same per-instance set-up.
 
 Sections:
 
@@ -135,7 +137,7 @@ def _paper_problem():
 def bench_paper(repeats: int = 5) -> dict[str, Any]:
     """The paper case, warm: persistent search, cvxpy route and brute force, same process."""
     problem = _paper_problem()
-    solve(problem)  # warm-up: imports, the hull table of this target, HiGHS start-up
+    solve(problem)  # warm-up: imports, the shipped hull table, HiGHS start-up
 
     def best_of(fn) -> tuple[float, Any]:
         times, res = [], None

@@ -15,6 +15,7 @@ from allocator.allocation.bruteforce import all_optima, brute_force
 from allocator.allocation.exact import solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.synthetic import random_problem
+from allocator.allocation.tangent import TangentCuts
 from allocator.errors import InfeasibleError, SolverError
 from allocator.prob import ball_probability, necessary_variance_bound, sufficient_variance_bound
 
@@ -147,6 +148,19 @@ def test_new_search_and_cvxpy_route_agree(method: str) -> None:
     assert both >= 25
 
 
+def _boundary_scales(d: np.ndarray, target: float, radius: float, steps: int) -> np.ndarray:
+    """Per eigenvalue direction ``d`` (rows), the largest passing scale, by bisection."""
+    lo = np.zeros(len(d))
+    hi = np.full(len(d), necessary_variance_bound(target, radius)) / d[:, 0] * 1.001
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        cov = np.zeros((len(d), 3, 3))
+        cov[:, [0, 1, 2], [0, 1, 2]] = mid[:, None] * d
+        ok = ball_probability(cov, radius) >= target
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return lo
+
+
 def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
     rng = np.random.default_rng(5)
     for target in (0.05, 0.3, 0.667, 0.9, 0.99):
@@ -154,15 +168,7 @@ def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
         # Eigenvalue vectors on the boundary: scale random directions until P = target.
         d = rng.dirichlet([0.3, 0.3, 0.3], size=400)
         d = -np.sort(-d, axis=1)
-        lo = np.zeros(len(d))
-        hi = np.full(len(d), necessary_variance_bound(target, 2.0)) / d[:, 0] * 1.001
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            cov = np.zeros((len(d), 3, 3))
-            cov[:, [0, 1, 2], [0, 1, 2]] = mid[:, None] * d
-            ok = ball_probability(cov, 2.0) >= target
-            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-        lam = lo[:, None] * d
+        lam = _boundary_scales(d, target, 2.0, 60)[:, None] * d
         # Random rotations do not matter (P depends on the eigenvalues only): every
         # passing covariance is below every bound.
         assert np.all(lam @ weights.T <= h[None, :] * (1 + 1e-12))
@@ -175,8 +181,28 @@ def test_hull_bounds_hold_for_random_covariances_and_are_tight() -> None:
         assert h[kt] >= max(c_nec, 3 * sufficient_variance_bound(target, 2.0))
 
 
+def test_shipped_hull_bounds_are_the_computed_ones_and_hold_between_grid_targets() -> None:
+    shipped = hull._shipped()
+    assert sorted(shipped) == list(range(10, 1000))
+    rng = np.random.default_rng(8)
+    # Some rows recomputed (the table's own routine, a few ulps of freedom for the platform).
+    for k in (10, 11, 333, 667, 999, *rng.integers(10, 1000, size=3)):
+        assert np.allclose(shipped[int(k)], hull._table(k / 1000), rtol=1e-6, atol=0), k
+    # Every row, used for any target in its step, holds at boundary points of that target.
+    targets = np.concatenate([[0.0105, 0.6675, 0.9995], rng.uniform(0.01, 1.0, size=20)])
+    d = -np.sort(-rng.dirichlet([0.3, 0.3, 0.3], size=150), axis=1)
+    for target in targets:
+        weights, h = hull.grid_weight_bounds(float(target), 1.0)
+        assert hull.grid_target(float(target)) <= target < hull.grid_target(float(target)) + hull.GRID + 1e-12
+        lam = _boundary_scales(d, float(target), 1.0, 50)[:, None] * d
+        assert np.all(lam @ weights.T <= h[None, :] * (1 + 1e-12)), target
+    # Below the grid the bound is computed at the target itself.
+    assert np.array_equal(hull.grid_weight_bounds(0.004, 2.0)[1], hull.weight_bounds(0.004, 2.0)[1])
+
+
 @pytest.mark.parametrize("method", POOL_METHODS)
 def test_search_cuts_never_remove_a_feasible_assignment(method: str) -> None:
+    planes = 0
     for seed in range(12):
         problem = random_problem(3000 + seed, monotone_costs=True, infeasible_fraction=0.0)
         pool = search.SearchPool()
@@ -193,6 +219,51 @@ def test_search_cuts_never_remove_a_feasible_assignment(method: str) -> None:
                 row = rows.row(i, w, basis)
                 flat = feasible + problem.offsets[None, :-1]
                 assert np.all(row[flat].sum(axis=1) <= 1.0 + 1e-9)
+        # A tangent plane holds at every target: finished at the solve's target and at
+        # a lower one, its row keeps every assignment that passes there.
+        planes += len(pool.tangents)
+        for t in (problem.target, 0.5 * problem.target):
+            at = problem.with_target(t)
+            ok = every[at.min_probability(every) >= t] + problem.offsets[None, :-1]
+            tc = TangentCuts(at)
+            for plane in pool.planes_for([frozenset(problem.constraint_names)]):
+                a, b = tc.finish(plane)
+                assert np.all(a[ok].sum(axis=1) <= b)
+    assert planes > 0
+
+
+def test_pooled_tangent_planes_follow_the_groups() -> None:
+    """A plane of a joint group is not reused where its constraints are apart; the rest hold."""
+    base = random_problem(34, n_parameters=(8, 10), n_components=4, n_grades=(3, 5), n_constraints=3,
+                          monotone_costs=True, infeasible_fraction=0.0)
+    joint = dataclasses.replace(base, groups=(0, 0, 1))
+    joint = joint.with_target(0.6 * float(joint.min_probability(joint.tightest())))
+    pool = search.SearchPool()
+    got = solve(joint, method="highspy", pool=pool)
+    assert got.cost == pytest.approx(brute_force(joint).cost, abs=1e-9)
+    names = base.constraint_names
+    kinds = {held for _, held in pool.tangents}
+    assert frozenset(names[:2]) in kinds
+    apart = [frozenset([n]) for n in names]
+    kept = pool.planes_for(apart)
+    assert len(kept) == sum(held <= frozenset(names[2:]) for _, held in pool.tangents) < len(pool.tangents)
+    # Where every constraint is one group, every plane holds, at this target and the base's.
+    grids = np.stack(np.meshgrid(*[np.arange(g) for g in base.n_grades], indexing="ij"), -1)
+    every = grids.reshape(-1, base.n_components)
+    one = dataclasses.replace(base, groups=(0, 0, 0)).with_target(0.5 * joint.target)
+    for problem in (one, base.with_target(joint.target)):
+        groups = [frozenset(names)] if problem is one else apart
+        planes = pool.planes_for(groups)
+        assert planes
+        ok = every[problem.min_probability(every) >= problem.target] + problem.offsets[None, :-1]
+        tc = TangentCuts(problem)
+        for plane in planes:
+            a, b = tc.finish(plane)
+            assert np.all(a[ok].sum(axis=1) <= b)
+    # Solved again with the held planes, the least costs stay brute force's.
+    for problem in (one, base.with_target(joint.target)):
+        assert solve(problem, method="highspy", pool=pool).cost == pytest.approx(brute_force(problem).cost,
+                                                                                 abs=1e-9)
 
 
 def test_pool_carries_over_targets_and_added_constraints() -> None:

@@ -297,7 +297,7 @@ def _solve(
         failing_points = [(cand, p_min)]
         if strengthen:
             points, values = minimal_failing_points(problem, cand, [np.asarray(o) for o in orders])
-            failing_points = list(zip(points, values.tolist()))
+            failing_points = list(zip(points, values.min(axis=1).tolist()))
         added = False
         for point, p_fail in failing_points:
             if pool.add_no_good(point, p_fail):

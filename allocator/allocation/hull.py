@@ -22,17 +22,25 @@ componentwise minimum ``d⁻`` and maximum ``d⁺`` of its corners, any feasible
 ``λ ≤ s*(d⁻) d⁺``. The corner points ``μ = s*(d⁻) d⁺`` therefore dominate ``F`` and
 ``h(w) ≤ max_μ w·μ``. The only inexactness left is the probability itself
 (absolute error below 1e-12).
+
+The feasible set shrinks as the target rises, so a bound at a lower target holds at a
+higher one (a little looser). The searches take the bound at the target rounded down to
+a multiple of 1e-3; those from 0.010 to 0.999 are shipped in ``data/hull_bounds.csv``
+(written by ``experiments/hull_table.py``), so that a solve does not spend 0.05–0.15 s
+on its table.
 """
 
 from __future__ import annotations
 
 import functools
+import math
+from importlib import resources
 
 import numpy as np
 
 from allocator.prob import necessary_variance_bound, quadratic_form_cdf, sufficient_variance_bound
 
-__all__ = ["WEIGHTS", "weight_bounds"]
+__all__ = ["WEIGHTS", "GRID", "grid_target", "grid_weight_bounds", "weight_bounds"]
 
 WEIGHTS = np.array([(1.0, 0.0, 0.0), (1.0, 0.5, 0.0), (1.0, 1.0, 0.0), (1.0, 0.5, 0.5), (1.0, 1.0, 0.5),
                     (1.0, 1.0, 1.0)])
@@ -126,6 +134,50 @@ def _table(target: float) -> np.ndarray:
     bound[one] = np.minimum(bound[one], necessary_variance_bound(target, 1.0) * (1.0 + 1e-12))
     bound.setflags(write=False)
     return bound
+
+
+_STEPS = 1000
+GRID = 1.0 / _STEPS
+"""Step of the target grid whose bounds are shared (and shipped, from 0.010 to 0.999)."""
+
+_SHIPPED = "hull_bounds.csv"
+
+
+def _grid_index(target: float) -> int:
+    k = math.floor(target * _STEPS)
+    return k if k / _STEPS <= target else k - 1
+
+
+def grid_target(target: float) -> float:
+    """The largest multiple of :data:`GRID` at or below ``target`` (``target`` itself below 0.01)."""
+    return target if target < 0.01 else _grid_index(target) / _STEPS
+
+
+@functools.lru_cache(maxsize=1)
+def _shipped() -> dict[int, np.ndarray]:
+    """Grid index (``target / GRID``) → bounds at radius 1, from the package's table; empty if absent."""
+    try:
+        text = resources.files("allocator").joinpath("data", _SHIPPED).read_text()
+    except (FileNotFoundError, OSError):
+        return {}
+    rows = np.loadtxt(text.splitlines(), delimiter=",", skiprows=1, ndmin=2)
+    out = {}
+    for row in rows:
+        bound = row[1:].copy()
+        bound.setflags(write=False)
+        out[int(round(row[0] * _STEPS))] = bound
+    return out
+
+
+def grid_weight_bounds(target: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`weight_bounds` at :func:`grid_target` of ``target``: valid at ``target``.
+
+    Read from the shipped table when it holds that grid target, computed otherwise.
+    """
+    target = float(target)
+    held = _shipped().get(_grid_index(target)) if target >= 0.01 else None
+    bound = _table(grid_target(target)) if held is None or len(held) != len(WEIGHTS) else held
+    return WEIGHTS, bound * float(radius) ** 2
 
 
 def weight_bounds(target: float, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -8,12 +8,17 @@ families, both valid for every assignment that meets the target:
   outer description of the set of covariances whose ball probability reaches the
   target. The trace cut ``W = I`` is held for every constraint from the start; a failing
   candidate adds the cut of the weight that it violates most, in its own eigenbasis.
+- *tangent cuts* (:mod:`allocator.allocation.tangent`): ``log P`` is concave in the
+  log-variances, so the tangent plane at a failing candidate bounds it from above and
+  cuts the candidate off; unlike the hull cuts these touch the feasible set, and a plane
+  holds at every target.
 - *monotone no-goods* at minimal failing points (some component must be tighter), as
   in the reference route :mod:`allocator.allocation.exact`.
 
 Each master solve is a lower bound on the least cost (the master is a relaxation), and
 each failing candidate is repaired into a passing assignment (tighten greedily, then
-loosen greedily), which is an upper bound. The search stops when the master's candidate
+loosen greedily), which is an upper bound; it is handed to the next master solve as its
+starting solution, so that HiGHS prunes with it from the first node. The search stops when the master's candidate
 passes (it is then optimal) or the lower bound reaches the incumbent's cost; at the time
 limit it returns the incumbent with its certified lower bound and gap.
 
@@ -24,9 +29,10 @@ declares a lazy-constraint callback but never calls it, so the cuts cannot enter
 tree during the solve itself.)
 
 Cuts live in a :class:`SearchPool` keyed by constraint name, so that they carry over
-between targets (Pareto front: hull weights hold at every target, a no-good from a point
-whose value is ``p`` at every target above ``p``) and between pose rounds (a no-good
-stays valid when constraints are added).
+between targets (Pareto front: hull weights and tangent planes hold at every target, a
+no-good from a point whose value is ``p`` at every target above ``p``) and between pose
+rounds (a no-good stays valid when constraints are added, a tangent plane of a group's
+constraints whenever they stay in one group).
 """
 
 from __future__ import annotations
@@ -38,9 +44,10 @@ from typing import Callable
 
 import numpy as np
 
-from allocator.allocation.hull import weight_bounds
+from allocator.allocation.hull import grid_weight_bounds
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
+from allocator.allocation.tangent import Tangent, TangentCuts
 from allocator.errors import SolverError
 
 __all__ = ["SearchPool", "search", "available"]
@@ -51,7 +58,9 @@ _SLACK = 1e-9
 # The incumbent is proven optimal when the master's bound comes within this (relative).
 _CLOSE = 1e-12
 # Failing points tightened per failing candidate, each along another component order.
-_ORDERS = 16
+_ORDERS = 4
+# A candidate is cut by a tangent plane of a group that it fails by more than this (log P).
+_VIOLATION = 1e-7
 
 Progress = Callable[[dict], None]
 
@@ -107,12 +116,18 @@ class SearchPool:
     hull
         Per constraint name, the ``(weight, eigenbasis)`` pairs of its hull cuts.
     no_goods
-        Minimal failing points ``(grade indices, value, constraint names)``: the point's
-        smallest group value over those constraints was ``value``.
+        Minimal failing points ``(grade indices, value, constraint names)``: the product
+        of the point's probabilities over those constraints (its failing group) was
+        ``value``; the point fails wherever they lie inside one group and the target is
+        above ``value``.
+    tangents
+        Tangent planes ``(plane, constraint names)`` of the product of those constraints'
+        probabilities; a row wherever they lie in one group.
     """
 
     hull: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     no_goods: list[tuple[np.ndarray, float, frozenset]] = field(default_factory=list)
+    tangents: list[tuple[Tangent, frozenset]] = field(default_factory=list)
     _seen: set = field(default_factory=set, repr=False)
 
     def add_hull(self, name: str, weight: np.ndarray, basis: np.ndarray) -> bool:
@@ -130,6 +145,23 @@ class SearchPool:
         self._seen.add(key)
         self.no_goods.append((point.copy(), float(value), names))
         return True
+
+    def add_tangent(self, point: np.ndarray, plane: Tangent, names: frozenset) -> bool:
+        """Hold the plane of ``names`` at ``point`` (grade indices); False if held already."""
+        key = ("tangent", point.tobytes(), names)
+        if key in self._seen:
+            return False
+        self._seen.add(key)
+        self.tangents.append((plane, names))
+        return True
+
+    def planes_for(self, groups: list[frozenset]) -> list[Tangent]:
+        """The planes that hold for a problem whose groups have these constraint names.
+
+        A plane of the product over ``names`` holds wherever ``names`` lie inside one
+        group: the group's product is at most theirs.
+        """
+        return [plane for plane, names in self.tangents if any(names <= g for g in groups)]
 
 
 class _Master:
@@ -181,15 +213,36 @@ class _Master:
         self.h.addRow(-self.inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), coeffs[nz].astype(float))
         self.rows += 1
 
+    def add_row(self, coeffs: np.ndarray, rhs: float) -> None:
+        """``coeffs · x ≤ rhs``, scaled to coefficients of at most 1."""
+        scale = float(np.abs(coeffs).max())
+        if not scale > 0:
+            return
+        nz = np.flatnonzero(coeffs)
+        self.h.addRow(-self.inf, rhs / scale, len(nz), nz.astype(np.int32), (coeffs[nz] / scale).astype(float))
+        self.rows += 1
+
     def add_no_good(self, point: np.ndarray) -> None:
         idx = np.concatenate([np.arange(self.offsets[j], self.offsets[j] + int(k)) for j, k in enumerate(point)]
                              ).astype(np.int32)
         self.h.addRow(1.0, self.inf, len(idx), idx, np.ones(len(idx)))
         self.rows += 1
 
-    def solve(self, remaining: float) -> tuple[str, np.ndarray | None, float]:
-        """``(status, candidate, lower bound)``; status ``optimal``, ``time_limit`` or ``error``."""
+    def solve(self, remaining: float, start: np.ndarray | None = None) -> tuple[str, np.ndarray | None, float]:
+        """``(status, candidate, lower bound)``; status ``optimal``, ``time_limit`` or ``error``.
+
+        ``start`` (grade indices) is a point that meets every row, handed to HiGHS as its
+        first incumbent. (On the 13-target front of the 20-component robust problem this
+        took the front from about 11 s to 9 s.)
+        """
         h = self.h
+        if start is not None:
+            sol = self.hs.HighsSolution()
+            x = np.zeros(self.n)
+            x[self.offsets[:-1] + start] = 1.0
+            sol.col_value = list(x)
+            sol.value_valid = True
+            h.setSolution(sol)
         h.setOptionValue("time_limit", float(max(remaining, 1e-3)))
         h.run()
         status = h.getModelStatus()
@@ -204,24 +257,12 @@ class _Master:
         return "error", None, -math.inf
 
 
-def _table_target(target: float) -> float:
-    """The target rounded down to a multiple of 1e-3, so that hull tables are shared.
-
-    The feasible set only shrinks as the target rises, so a bound computed at a lower
-    target holds (a little looser); bisections over targets then reuse a few tables.
-    """
-    if target < 0.01:
-        return target
-    t = math.floor(target * 1000.0) / 1000.0
-    return t if t <= target else t - 1e-3
-
-
 class _HullRows:
     """Hull-cut rows of one problem at one target."""
 
     def __init__(self, problem: AllocationProblem) -> None:
         self.problem = problem
-        self.weights, self.h = weight_bounds(_table_target(problem.target), problem.radius)
+        self.weights, self.h = grid_weight_bounds(problem.target, problem.radius)
         self.flat = problem.flat_blocks  # (m, N, 3, 3)
         self.fixed = problem.fixed_blocks
 
@@ -252,7 +293,7 @@ def minimal_failing_points(problem: AllocationProblem, point: np.ndarray,
     at which the point still fails; all orders advance together,
     so every step is one batched probability call instead of one per order.
 
-    Returns the points ``(O, J)`` and their smallest group values ``(O,)``.
+    Returns the points ``(O, J)`` and their group values ``(O, groups)``.
     """
     target = problem.target
     order = np.asarray(orders)
@@ -278,7 +319,7 @@ def minimal_failing_points(problem: AllocationProblem, point: np.ndarray,
             while k > 0 and seg[k - 1]:
                 k -= 1
             g[o, comp[o]] = k
-    return g, np.atleast_1d(problem.min_probability(g))
+    return g, np.atleast_2d(problem.combine(problem.probabilities(g)))
 
 
 def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
@@ -357,11 +398,12 @@ def search(
     start = time.perf_counter()
     pool = SearchPool() if pool is None else pool
     names = problem.constraint_names
-    name_set = frozenset(names)
     index = {nm: i for i, nm in enumerate(names)}
     master = _Master(problem)
     hull = _HullRows(problem)
-    counts = {"hull": 0, "no_good": 0}
+    tangent = TangentCuts(problem)
+    group_names = [frozenset(names[i] for i in np.flatnonzero(tangent.group == g)) for g in range(tangent.n_groups)]
+    counts = {"hull": 0, "tangent": 0, "no_good": 0}
 
     # Trace cut at every constraint, then everything the pool holds for these names.
     eye = np.eye(3)
@@ -375,9 +417,12 @@ def search(
                     master.add_le(row)
                     counts["hull"] += 1
     for point, value, where in pool.no_goods:
-        if value < problem.target and where <= name_set:
+        if value < problem.target and any(where <= g for g in group_names):
             master.add_no_good(point)
             counts["no_good"] += 1
+    for plane in pool.planes_for(group_names):
+        master.add_row(*tangent.finish(plane))
+        counts["tangent"] += 1
 
     best = problem.tightest()
     best_cost = float(problem.cost(best))
@@ -407,9 +452,15 @@ def search(
         added = 0
         points, values = minimal_failing_points(problem, cand, orders)
         for point, value in zip(points, values):
-            if pool.add_no_good(point, float(value), name_set):
+            worst = int(np.argmin(value))
+            if pool.add_no_good(point, float(value[worst]), group_names[worst]):
                 master.add_no_good(point)
                 counts["no_good"] += 1
+                added += 1
+        for plane in tangent.tangents(tangent.onehot(cand), tolerance=_VIOLATION):
+            if pool.add_tangent(cand, plane, group_names[plane.group]):
+                master.add_row(*tangent.finish(plane))
+                counts["tangent"] += 1
                 added += 1
         covs = problem.covariances(cand)
         for i in np.flatnonzero(probs < problem.target):
@@ -439,7 +490,7 @@ def search(
             break
         solves += 1
         failing.clear()
-        state, cand, bound = master.solve(remaining)
+        state, cand, bound = master.solve(remaining, best)
         if state == "time_limit":
             lower = max(lower, bound)
             status = "time_limit"

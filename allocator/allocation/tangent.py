@@ -43,13 +43,14 @@ the other components.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from allocator.allocation.problem import AllocationProblem
 from allocator.prob.gchisq import unchecked_ball_probability, unchecked_ball_probability_gradient
 
-__all__ = ["TangentCuts"]
+__all__ = ["Tangent", "TangentCuts"]
 
 # Tangent points where some probability falls below this are moved towards the tightest
 # grades first: the contour's absolute error (1e-12) is then a small relative error in
@@ -57,6 +58,21 @@ __all__ = ["TangentCuts"]
 _SMALLEST_P = 1e-6
 # Relative slack on the right-hand side, for the rounding in P, its gradient and the sums.
 _SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class Tangent:
+    """A tangent plane of one group's ``log P``, free of the target.
+
+    Every assignment with group value ``≥ p`` satisfies
+    ``coefficients · x ≤ log_value − log p`` (one-hot ``x``), with the ``infinite``
+    columns (grades of variance zero) at ``−∞``.
+    """
+
+    coefficients: np.ndarray
+    infinite: np.ndarray
+    log_value: float
+    group: int
 
 
 class TangentCuts:
@@ -188,6 +204,16 @@ class TangentCuts:
             Coefficients ``(N,)`` and right-hand side; every assignment that meets the
             target satisfies every returned row.
         """
+        return [self.finish(part) for part in self.tangents(x, violated_only=violated_only, tolerance=tolerance,
+                                                            groups=groups)]
+
+    def tangents(self, x: np.ndarray, *, violated_only: bool = True, tolerance: float = 0.0,
+                 groups: np.ndarray | None = None) -> list[Tangent]:
+        """The tangent planes behind :meth:`cuts`, free of the target (same arguments).
+
+        A plane holds for every target: :meth:`finish` makes it a row for this problem's
+        target, so that a Pareto front or a budget search reuses it at the next target.
+        """
         p = self.problem
         rows = self._rows(groups)
         vpair = self.point_variances(x)
@@ -197,7 +223,8 @@ class TangentCuts:
             rows = groups = None
         jac = p.jacobians if rows is None else p.jacobians[rows]
         members = self.members if rows is None else self.members[rows]
-        rhs_all = self._combine(prob, rows, groups) - self.log_target
+        log_group = self._combine(prob, rows, groups)
+        rhs_all = log_group - self.log_target
         label = np.arange(self.n_groups) if groups is None else np.asarray(groups)
         pick = np.flatnonzero(rhs_all < -tolerance) if violated_only else np.arange(len(label))
         if not len(pick):
@@ -216,10 +243,15 @@ class TangentCuts:
             infinite = ((live & self.zero).astype(float) @ ((s.T > 0) @ members[:, wanted])) > 0
         else:
             infinite = np.zeros(coeff.shape, dtype=bool)
-        return [self._finish(coeff[:, k], infinite[:, k], float(rhs_all[q])) for k, q in enumerate(pick)]
+        return [Tangent(coeff[:, k], infinite[:, k], float(log_group[q]), int(wanted[k])) for k, q in enumerate(pick)]
 
-    def _finish(self, a: np.ndarray, inf: np.ndarray, rhs: float) -> tuple[np.ndarray, float]:
-        """Replace the ``−∞`` coefficients by finite ones that keep the row valid; add the slack."""
+    def finish(self, plane: Tangent) -> tuple[np.ndarray, float]:
+        """The row ``a·x ≤ b`` of a tangent plane at this problem's target.
+
+        ``−∞`` coefficients (grades of variance zero) become finite ones that keep the row
+        valid, and a relative slack is added to the right-hand side.
+        """
+        a, inf, rhs = plane.coefficients, plane.infinite, plane.log_value - self.log_target
         offs = self.problem.offsets
         J = self.problem.n_components
         top = np.maximum.reduceat(np.where(inf, -np.inf, a), self.starts)
