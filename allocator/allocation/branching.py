@@ -21,8 +21,9 @@ fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``
 its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
 the box's optimum; one that fails (by less than its tangent row can separate) has its
 up-cone split off as in the lattice search. Otherwise the search
-branches on the fractional component whose LP weights straddle the widest cost range, at
-the mean of its LP grades. Boxes go best bound first, so at a time limit the smallest open bound is a
+branches at the mean of a fractional component's LP grades: of the two components whose
+LP weights straddle the widest cost ranges, the one whose children's LP bounds rise most
+(strong branching; the children enter with those bounds). Boxes go best bound first, so at a time limit the smallest open bound is a
 certified lower bound.
 
 Rows that stay slack are dropped from the LP after a while (they remain valid; they are
@@ -69,6 +70,10 @@ _MAX_IDLE = 40
 _REPORT_EVERY = 0.5
 # Every this many boxes the LP optimum is rounded and repaired into a candidate incumbent.
 _REPAIR_EVERY = 8
+# Candidates of the strong branching. (20 × 6, seeds 0–9, 10 s: 2 proved 8 of 10 in 43 s
+# in all, against 7 of 10 in 46 s for the widest spread alone; 4 and 8 cost more in LP
+# solves than they saved in boxes; pseudo-costs from the probes chose worse splits.)
+_STRONG = 2
 
 
 class _CutLP(OneHotLP):
@@ -177,6 +182,20 @@ class _CutLP(OneHotLP):
             for a, b in found:
                 self._add(a, b, "tangent")
         return value - _LP_TOLERANCE * max(1.0, abs(value)), x, reduced
+
+    def probe(self, lo: np.ndarray, hi: np.ndarray) -> float:
+        """The LP bound over a box with the rows as they are (no separation); inf when empty."""
+        self.restrict(lo, hi)
+        self.h.run()
+        self.solves += 1
+        ms = self.hs.HighsModelStatus
+        status = self.h.getModelStatus()
+        if status == ms.kInfeasible:
+            return math.inf
+        if status != ms.kOptimal:
+            return -math.inf
+        value = float(self.h.getInfo().objective_function_value)
+        return value - _LP_TOLERANCE * max(1.0, abs(value))
 
     @property
     def rows(self) -> int:
@@ -349,10 +368,25 @@ def tangent_search(
             fractional = np.array([int(np.argmin([sg.max() for sg in segs]))])
         if nodes % _REPAIR_EVERY == 1:
             consider(_repair(problem, np.clip(rounded, lo, hi)))
-        j = int(fractional[np.argmax(spread[fractional])])
-        mean = float(segs[j] @ np.arange(len(segs[j])))
-        split = min(max(int(math.floor(mean)), int(lo[j])), int(hi[j]) - 1)
-        _push_split(heap, tie, value, lo, hi, j, split, lo_moved)
+        # Strong branching over the widest-spread candidates: the split whose children's
+        # LP bounds (rows as they stand) rise most, by the product of the two rises; the
+        # children keep those bounds, and one that reaches the incumbent is not pushed.
+        best_score, choice = -1.0, None
+        for j in fractional[np.argsort(-spread[fractional], kind="stable")[:_STRONG]]:
+            j = int(j)
+            mean = float(segs[j] @ np.arange(len(segs[j])))
+            split = min(max(int(math.floor(mean)), int(lo[j])), int(hi[j]) - 1)
+            left_hi, right_lo = hi.copy(), lo.copy()
+            left_hi[j], right_lo[j] = split, split + 1
+            left, right = lp.probe(lo, left_hi), lp.probe(right_lo, hi)
+            score = max(min(left, 1e300) - lp_value, 1e-12) * max(min(right, 1e300) - lp_value, 1e-12)
+            if score > best_score:
+                best_score, choice = score, (left_hi, right_lo, left, right)
+        left_hi, right_lo, left, right = choice
+        if not close(left):
+            heapq.heappush(heap, (max(value, left), next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
+        if not close(right):
+            heapq.heappush(heap, (max(value, right), next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
         now = time.perf_counter()
         if progress is not None and now - last_report >= _REPORT_EVERY:
             last_report = now
