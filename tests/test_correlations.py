@@ -232,6 +232,63 @@ def test_correlated_monte_carlo_agrees_with_correlated_exact(shoe_last_dict: dic
     assert again.hits == est.hits
 
 
+@pytest.mark.parametrize("distribution", ["normal", "uniform"])
+def test_joint_monte_carlo_draws_the_correlated_errors(shoe_last_dict: dict, shoe_last: Machine,
+                                                       distribution: str) -> None:
+    from allocator.synthesis import orientation
+
+    m = shoe(shoe_last_dict, GROUPS_SHOE)
+    n = 200_000
+    theta = 150e-6
+    est = orientation.joint_monte_carlo(m, "primary", station="1", pose=SHOE_POSE, radius=0.05, angle_limit=theta,
+                                        samples=n, seed=4, distribution=distribution)
+    # Its marginal of the same draws is simulate's correlated estimate (same transform).
+    ref = montecarlo.simulate(m, "primary", station="1", pose=SHOE_POSE, radius=0.05, samples=n, seed=4,
+                              distribution=distribution)
+    lo, hi = wilson_interval(int(round(est.p_position * n)), n, confidence=0.999)
+    r_lo, r_hi = wilson_interval(ref.hits, n, confidence=0.999)
+    assert lo <= r_hi and r_lo <= hi, (est.p_position, ref.p)
+    if distribution == "normal":
+        exact = synthesis.probability(m, "primary", station="1", pose=SHOE_POSE, radius=0.05)
+        independent = synthesis.probability(shoe_last, "primary", station="1", pose=SHOE_POSE, radius=0.05)
+        assert lo <= exact <= hi, (exact, lo, hi)
+        assert not lo <= independent <= hi, (independent, lo, hi)
+        # The tilt marginal: the (linear) tilt probability with the correlations, within its interval.
+        tilt = orientation.tilt_probability(m, "primary", station="1", pose=SHOE_POSE, angle_limit=theta)
+        t_lo, t_hi = wilson_interval(int(round(est.p_tilt * n)), n, confidence=0.999)
+        assert t_lo <= tilt <= t_hi, (tilt, t_lo, t_hi)
+    again = orientation.joint_monte_carlo(m, "primary", station="1", pose=SHOE_POSE, radius=0.05, angle_limit=theta,
+                                          samples=n, seed=4, distribution=distribution)
+    assert again.hits == est.hits
+
+
+def test_variance_contributions_take_the_correlations(shoe_last_dict: dict, shoe_last: Machine) -> None:
+    from allocator.analysis import sensitivity
+
+    m = shoe(shoe_last_dict, GROUPS_SHOE)
+    vc = sensitivity.variance_contributions(m, "1", SHOE_POSE, "primary")
+    cov = synthesis.covariance(m, "primary", station="1", pose=SHOE_POSE)
+    plain = sensitivity.variance_contributions(shoe_last, "1", SHOE_POSE, "primary")
+    # The shares add up to the correlated trace, which the independent one misses.
+    assert vc.total == pytest.approx(np.trace(cov), rel=1e-12)
+    assert abs(plain.total - np.trace(cov)) > 1e-3 * np.trace(cov)
+    assert sum(vc.by_parameter.values()) == pytest.approx(100.0, abs=1e-9)
+    # Each share is its row of Σ_km σ_k σ_m C_km J_k·J_m, by hand.
+    model = error_model(m, "1")
+    params = list(model.parameters)
+    rho = hand_correlation(m, GROUPS_SHOE, params)
+    sd = sigmas(m, "primary")
+    d = np.array([sd[p] for p in params])
+    jac = model.jacobian(SHOE_POSE)
+    rows = [sum(d[k] * d[j] * rho[k, j] * float(jac[:, k] @ jac[:, j]) for j in range(len(params)))
+            for k in range(len(params))]
+    assert [vc.by_parameter[p] for p in params] == pytest.approx(list(100.0 * np.array(rows) / np.trace(cov)),
+                                                                 rel=1e-9, abs=1e-12)
+    # A coefficient of zero gives the independent shares exactly.
+    zero = shoe(shoe_last_dict, [{**g, "coefficient": 0.0} for g in GROUPS_SHOE])
+    assert sensitivity.variance_contributions(zero, "1", SHOE_POSE, "primary").by_parameter == plain.by_parameter
+
+
 def test_drawn_errors_have_the_group_correlation(shoe_last_dict: dict) -> None:
     m = shoe(shoe_last_dict, GROUPS_SHOE)
     n = 200_000

@@ -32,6 +32,7 @@ from allocator.model.tolerances import DISTRIBUTIONS, variances
 from allocator.kinematics.transforms import is_angular
 from allocator.analysis.workspace import resolve_delta
 from allocator.kinematics.errormodel import error_model
+from allocator.model.correlations import machine_correlation
 
 if TYPE_CHECKING:
     from allocator.model.machine import Machine
@@ -496,12 +497,13 @@ def local_sensitivity(
 
 @dataclass
 class VarianceContributions:
-    """Shares of E‖e‖² = trace(Σ), Σ = J diag(σ²) Jᵀ, at one pose.
+    """Shares of E‖e‖² = trace(Σ), Σ = J D C D Jᵀ (``D = diag(σ)``, ``C`` the correlations), at one pose.
 
     Attributes
     ----------
     by_parameter : dict
-        parameter → c_k in percent (sums to 100).
+        parameter → c_k in percent (sums to 100; with correlations a share can be
+        negative, where a parameter's correlated partners cancel part of its error).
     by_component : dict
         component → sum of its parameters' c_k, percent.
     total : float
@@ -545,6 +547,11 @@ def variance_contributions(
 ) -> VarianceContributions:
     """c_k = σ_k² ‖J_k‖² / Σ_m σ_m² ‖J_m‖² (percent) at one pose under a scheme.
 
+    With ``[[correlations]]`` in the model, ``trace(Σ) = Σ_km σ_k σ_m C_km J_k·J_m`` and
+    parameter ``k`` gets its row of that sum, ``c_k ∝ σ_k Σ_m C_km σ_m J_k·J_m`` (the
+    Euler allocation: the shares still add up to trace(Σ), and reduce to the formula above
+    when ``C = I``).
+
     Parameters
     ----------
     machine, station
@@ -564,7 +571,12 @@ def variance_contributions(
     ungoverned = [p for p in model.parameters if p not in var_all]
     var = np.array([var_all.get(p, 0.0) for p in model.parameters])
     jac = model.jacobian(q)
-    parts = var * np.sum(jac * jac, axis=0)
+    corr = machine_correlation(machine, list(model.parameters))
+    if corr is None:
+        parts = var * np.sum(jac * jac, axis=0)
+    else:
+        sd = np.sqrt(var)
+        parts = sd * ((corr * sd[None, :]) * (jac.T @ jac)).sum(axis=1)
     total = float(parts.sum())
     if not total > 0:
         raise AllocatorError(f"station {model.station.name}: trace(Σ) = {total} at this pose; allowed: a pose where some governed parameter moves the tool point")

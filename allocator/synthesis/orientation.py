@@ -190,7 +190,9 @@ def joint_monte_carlo(
     radius, angle_limit
         Limits on e_v (mm) and on the deviation (rad).
     samples, seed, distribution
-        Number of draws, seed, ``"normal"`` (σ = t/6) or ``"uniform"`` over the band.
+        Number of draws, seed, ``"normal"`` (σ = t/6) or ``"uniform"`` over the band; with
+        ``[[correlations]]`` in the model the draws are correlated as in
+        :func:`allocator.synthesis.montecarlo.simulate` (a Gaussian copula for ``"uniform"``).
     confidence
         Level of the Wilson interval.
     chunk
@@ -205,6 +207,11 @@ def joint_monte_carlo(
     model = error_model(machine, station)
     sc = scales(machine, assignment, distribution)
     scale = np.array([sc[p] for p in model.parameters])
+    # Correlated parameters ([[correlations]]) are drawn as simulate draws them: standard
+    # normals through a factor of the correlation matrix, then each parameter's σ and shape.
+    from allocator.synthesis.montecarlo import transform_for
+
+    shaped = transform_for(machine, assignment, model.parameters, distribution)
     q = model.pose_vector(pose)
     total = int(samples)
     children = np.random.SeedSequence(int(seed)).spawn(-(-total // chunk))
@@ -212,7 +219,9 @@ def joint_monte_carlo(
     for child in children:
         m = min(chunk, total - done)
         gen = np.random.Generator(np.random.PCG64(child))
-        if distribution == "normal":
+        if shaped is not None:
+            d = shaped(gen.standard_normal((m, len(scale))))
+        elif distribution == "normal":
             d = gen.standard_normal((m, len(scale))) * scale
         else:
             d = gen.uniform(-1.0, 1.0, (m, len(scale))) * scale
