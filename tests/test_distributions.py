@@ -157,6 +157,23 @@ def test_shaped_monte_carlo_agrees_with_independent_draws(name, shapes, grades, 
         assert abs(normal.p - ref) > half, (normal.p, ref, half)
 
 
+def test_joint_monte_carlo_draws_the_model_shapes(shoe_last_dict: dict) -> None:
+    from allocator.synthesis import orientation
+
+    m = shaped(shoe_last_dict, SHAPED)
+    radius = float(np.sqrt(np.trace(synthesis.covariance(m, "primary", station="1", pose=SHOE_POSE))))
+    n = 200_000
+    kw = dict(station="1", pose=SHOE_POSE, radius=radius, angle_limit=150e-6, samples=n, seed=21)
+    est = orientation.joint_monte_carlo(m, "primary", **kw)
+    ref = numpy_fraction(m, "primary", "1", SHOE_POSE, radius, n, seed=22)
+    half = 3.29 * math.sqrt(2 * est.p_position * (1 - est.p_position) / n)
+    assert abs(est.p_position - ref) < half, (est.p_position, ref, half)
+    # The test can fail: with every component forced normal the marginal moves outside.
+    normal = orientation.joint_monte_carlo(m, "primary", **kw, distribution="normal")
+    assert abs(normal.p_position - ref) > half, (normal.p_position, ref, half)
+    assert orientation.joint_monte_carlo(m, "primary", **kw).hits == est.hits
+
+
 def test_report_section_compares_exact_and_monte_carlo_per_shape() -> None:
     m = shaped(copy.deepcopy(XY), {"x rail": "uniform"}, source="xy.toml")
     radius = float(np.sqrt(np.trace(synthesis.covariance(m, "nominal", station="spot", pose=XY_POSE))))

@@ -154,7 +154,7 @@ def _orientation(machine, grades, station, pose, theta, with_mc, args, data) -> 
     if with_mc:
         est = orientation.joint_monte_carlo(machine, grades, station=station, pose=pose, radius=args.radius,
                                             angle_limit=theta, samples=args.samples, seed=args.seed,
-                                            distribution=_sigma_rule(args))
+                                            distribution=args.distribution)
         data["p_joint_mc"] = est.p
         data["p_joint_mc_ci"] = list(est.ci)
         data["joint_mc"] = est.to_dict()

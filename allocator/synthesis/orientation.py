@@ -173,7 +173,7 @@ def joint_monte_carlo(
     angle_limit: float,
     samples: int = 200_000,
     seed: int = 0,
-    distribution: str = "normal",
+    distribution: str = "model",
     confidence: float = 0.95,
     chunk: int = 1 << 16,
 ) -> JointEstimate:
@@ -190,9 +190,11 @@ def joint_monte_carlo(
     radius, angle_limit
         Limits on e_v (mm) and on the deviation (rad).
     samples, seed, distribution
-        Number of draws, seed, ``"normal"`` (σ = t/6) or ``"uniform"`` over the band; with
-        ``[[correlations]]`` in the model the draws are correlated as in
-        :func:`allocator.synthesis.montecarlo.simulate` (a Gaussian copula for ``"uniform"``).
+        Number of draws, seed, and the shapes as in
+        :func:`allocator.synthesis.montecarlo.simulate`: ``"model"`` (each component's
+        shape from the model file, all normal unless it says otherwise), ``"normal"``
+        (σ = t/6) or ``"uniform"`` over the band. With ``[[correlations]]`` in the model the
+        draws are correlated as there (a Gaussian copula for shapes other than normal).
     confidence
         Level of the Wilson interval.
     chunk
@@ -205,13 +207,13 @@ def joint_monte_carlo(
     start = time.perf_counter()
     assignment = resolve_grades(machine, grades)
     model = error_model(machine, station)
-    sc = scales(machine, assignment, distribution)
-    scale = np.array([sc[p] for p in model.parameters])
-    # Correlated parameters ([[correlations]]) are drawn as simulate draws them: standard
-    # normals through a factor of the correlation matrix, then each parameter's σ and shape.
+    # Correlated or shaped parameters are drawn as simulate draws them: standard normals
+    # through a factor of the correlation matrix, then each parameter's σ and shape.
     from allocator.synthesis.montecarlo import transform_for
 
     shaped = transform_for(machine, assignment, model.parameters, distribution)
+    sc = scales(machine, assignment, "normal" if distribution == "model" else distribution)
+    scale = np.array([sc[p] for p in model.parameters])
     q = model.pose_vector(pose)
     total = int(samples)
     children = np.random.SeedSequence(int(seed)).spawn(-(-total // chunk))
@@ -221,7 +223,7 @@ def joint_monte_carlo(
         gen = np.random.Generator(np.random.PCG64(child))
         if shaped is not None:
             d = shaped(gen.standard_normal((m, len(scale))))
-        elif distribution == "normal":
+        elif distribution != "uniform":
             d = gen.standard_normal((m, len(scale))) * scale
         else:
             d = gen.uniform(-1.0, 1.0, (m, len(scale))) * scale
