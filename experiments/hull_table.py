@@ -33,8 +33,7 @@ def grid() -> list[float]:
 
 def table_text() -> str:
     """The CSV text: ``target`` then one column per weight, full precision."""
-    head = "target," + ",".join("w=(" + " ".join(f"{x:g}" for x in w) + ")" for w in hull.WEIGHTS)
-    lines = [head]
+    lines = [hull._header()]
     for t in grid():
         bound = hull.weight_bounds(t, 1.0)[1]
         lines.append(f"{t:.3f}," + ",".join(repr(float(b)) for b in bound))

@@ -12,7 +12,7 @@ import pytest
 
 from allocator.allocation import hull, search
 from allocator.allocation.bruteforce import all_optima, brute_force
-from allocator.allocation.exact import solve
+from allocator.allocation.exact import CutPool, solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.synthetic import random_problem
 from allocator.allocation.tangent import TangentCuts
@@ -230,6 +230,20 @@ def test_search_cuts_never_remove_a_feasible_assignment(method: str) -> None:
                 a, b = tc.finish(plane)
                 assert np.all(a[ok].sum(axis=1) <= b)
     assert planes > 0
+
+
+@pytest.mark.parametrize("method", ["highspy", "cvxpy"])
+def test_a_pool_refuses_another_radius(method: str) -> None:
+    """Its cuts hold at one radius: at a larger one they would cut off passing assignments."""
+    problem = random_problem(5, n_components=4, n_grades=(3, 5), monotone_costs=True, infeasible_fraction=0.0)
+    pool = search.SearchPool() if method == "highspy" else CutPool()
+    solve(problem, method=method, pool=pool)
+    wider = dataclasses.replace(problem, radius=1.15 * problem.radius)
+    with pytest.raises(SolverError, match="radius"):
+        solve(wider, method=method, pool=pool)
+    # The same radius at another target is what a pool is for.
+    again = problem.with_target(0.9 * problem.target)
+    assert solve(again, method=method, pool=pool).cost == pytest.approx(brute_force(again).cost, abs=1e-9)
 
 
 def test_pooled_tangent_planes_follow_the_groups() -> None:

@@ -184,7 +184,11 @@ class _CutLP(OneHotLP):
         return value - _LP_TOLERANCE * max(1.0, abs(value)), x, reduced
 
     def probe(self, lo: np.ndarray, hi: np.ndarray) -> float:
-        """The LP bound over a box with the rows as they are (no separation); inf when empty."""
+        """The LP bound over a box with the rows as they are (no separation).
+
+        ``inf`` when no point of the box meets the rows, ``-inf`` when HiGHS ends without
+        an optimum.
+        """
         self.restrict(lo, hi)
         self.h.run()
         self.solves += 1

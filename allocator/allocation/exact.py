@@ -35,7 +35,7 @@ import numpy as np
 
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
-from allocator.allocation.search import minimal_failing_points
+from allocator.allocation.search import bind_radius, minimal_failing_points
 from allocator.allocation.solvers import Status, solver_chain
 from allocator.errors import InfeasibleError, SolverError
 from allocator.prob import necessary_variance_bound
@@ -64,7 +64,7 @@ def _fibonacci_hemisphere(count: int) -> np.ndarray:
 
 @dataclass
 class CutPool:
-    """Cuts that stay valid across solves of one problem at different targets.
+    """Cuts that stay valid across solves of one problem (one radius) at different targets.
 
     Directions are valid at every target (the necessary bound is recomputed from the
     target). A no-good derived from a point whose smallest probability is ``p`` is
@@ -73,6 +73,11 @@ class CutPool:
 
     directions: dict[int, list[np.ndarray]] = field(default_factory=dict)
     no_goods: list[tuple[np.ndarray, float]] = field(default_factory=list)
+    radius: float | None = None
+
+    def bind(self, radius: float) -> None:
+        """Tie the pool to ``radius`` on first use; refuse another radius later."""
+        self.radius = bind_radius(self.radius, radius, "CutPool")
 
     def add_direction(self, constraint: int, u: np.ndarray) -> bool:
         """Add a unit direction for a constraint; False when an equal one is held."""
@@ -230,6 +235,7 @@ def _solve(
         raise infeasibility_error(problem, probs_t)
 
     pool = CutPool() if pool is None else pool
+    pool.bind(problem.radius)
     c_nec = float(necessary_variance_bound(problem.target, problem.radius))
     master = _Master(problem, c_nec)
     counts = {"initial": 0, "eigen": 0, "no_good": 0}

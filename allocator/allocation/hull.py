@@ -157,16 +157,24 @@ def grid_target(target: float) -> float:
 def _shipped() -> dict[int, np.ndarray]:
     """Grid index (``target / GRID``) → bounds at radius 1, from the package's table; empty if absent."""
     try:
-        text = resources.files("allocator").joinpath("data", _SHIPPED).read_text()
-    except (FileNotFoundError, OSError):
+        lines = resources.files("allocator").joinpath("data", _SHIPPED).read_text().splitlines()
+        # The columns must be this module's weights, in order; otherwise every table is computed.
+        if lines[0] != _header():
+            return {}
+        rows = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
+    except (OSError, ValueError, IndexError):
         return {}
-    rows = np.loadtxt(text.splitlines(), delimiter=",", skiprows=1, ndmin=2)
     out = {}
     for row in rows:
         bound = row[1:].copy()
         bound.setflags(write=False)
         out[int(round(row[0] * _STEPS))] = bound
     return out
+
+
+def _header() -> str:
+    """The shipped table's first line: ``target`` and one column per weight of :data:`WEIGHTS`."""
+    return "target," + ",".join("w=(" + " ".join(f"{x:g}" for x in w) + ")" for w in WEIGHTS)
 
 
 def grid_weight_bounds(target: float, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,8 +10,9 @@ families, both valid for every assignment that meets the target:
   candidate adds the cut of the weight that it violates most, in its own eigenbasis.
 - *tangent cuts* (:mod:`allocator.allocation.tangent`): ``log P`` is concave in the
   log-variances, so the tangent plane at a failing candidate bounds it from above and
-  cuts the candidate off; unlike the hull cuts these touch the feasible set, and a plane
-  holds at every target.
+  cuts the candidate off (unless some probability there is below 1e-6 and the plane is
+  taken nearer the tightest grades); unlike the hull cuts these touch the feasible set,
+  and a plane holds at every target.
 - *monotone no-goods* at minimal failing points (some component must be tighter), as
   in the reference route :mod:`allocator.allocation.exact`.
 
@@ -107,9 +108,27 @@ def _new_highs():
     return h
 
 
+def bind_radius(held: float | None, radius: float, kind: str) -> float:
+    """The radius a cut pool holds at: ``radius`` on first use, and the same one after.
+
+    Raises
+    ------
+    SolverError
+        When ``radius`` differs from the one the pool's cuts were made at.
+    """
+    if held is not None and float(radius) != held:
+        raise SolverError(f"cut pool: its cuts hold at radius {held:g} mm, the problem has radius "
+                          f"{float(radius):g} mm; allowed: the same radius (pass a new {kind})")
+    return float(radius)
+
+
 @dataclass
 class SearchPool:
     """Cuts that stay valid across solves: other targets, more constraints.
+
+    Every cut is tied to the ball radius and to the constraint behind each name: a pool
+    serves problems with the same components, grades and radius, whose constraints of the
+    same name are the same (a problem with another radius is refused).
 
     Attributes
     ----------
@@ -128,7 +147,12 @@ class SearchPool:
     hull: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     no_goods: list[tuple[np.ndarray, float, frozenset]] = field(default_factory=list)
     tangents: list[tuple[Tangent, frozenset]] = field(default_factory=list)
+    radius: float | None = None
     _seen: set = field(default_factory=set, repr=False)
+
+    def bind(self, radius: float) -> None:
+        """Tie the pool to ``radius`` on first use; refuse another radius later."""
+        self.radius = bind_radius(self.radius, radius, "SearchPool")
 
     def add_hull(self, name: str, weight: np.ndarray, basis: np.ndarray) -> bool:
         held = self.hull.setdefault(name, [])
@@ -213,14 +237,15 @@ class _Master:
         self.h.addRow(-self.inf, 1.0 + _SLACK, len(nz), nz.astype(np.int32), coeffs[nz].astype(float))
         self.rows += 1
 
-    def add_row(self, coeffs: np.ndarray, rhs: float) -> None:
-        """``coeffs · x ≤ rhs``, scaled to coefficients of at most 1."""
+    def add_row(self, coeffs: np.ndarray, rhs: float) -> bool:
+        """``coeffs · x ≤ rhs``, scaled to coefficients of at most 1; False for an empty row (not added)."""
         scale = float(np.abs(coeffs).max())
         if not scale > 0:
-            return
+            return False
         nz = np.flatnonzero(coeffs)
         self.h.addRow(-self.inf, rhs / scale, len(nz), nz.astype(np.int32), (coeffs[nz] / scale).astype(float))
         self.rows += 1
+        return True
 
     def add_no_good(self, point: np.ndarray) -> None:
         idx = np.concatenate([np.arange(self.offsets[j], self.offsets[j] + int(k)) for j, k in enumerate(point)]
@@ -397,6 +422,7 @@ def search(
     """
     start = time.perf_counter()
     pool = SearchPool() if pool is None else pool
+    pool.bind(problem.radius)
     names = problem.constraint_names
     index = {nm: i for i, nm in enumerate(names)}
     master = _Master(problem)
@@ -421,8 +447,7 @@ def search(
             master.add_no_good(point)
             counts["no_good"] += 1
     for plane in pool.planes_for(group_names):
-        master.add_row(*tangent.finish(plane))
-        counts["tangent"] += 1
+        counts["tangent"] += master.add_row(*tangent.finish(plane))
 
     best = problem.tightest()
     best_cost = float(problem.cost(best))
@@ -458,8 +483,7 @@ def search(
                 counts["no_good"] += 1
                 added += 1
         for plane in tangent.tangents(tangent.onehot(cand), tolerance=_VIOLATION):
-            if pool.add_tangent(cand, plane, group_names[plane.group]):
-                master.add_row(*tangent.finish(plane))
+            if pool.add_tangent(cand, plane, group_names[plane.group]) and master.add_row(*tangent.finish(plane)):
                 counts["tangent"] += 1
                 added += 1
         covs = problem.covariances(cand)

@@ -545,7 +545,9 @@ def variance_contributions(
     *,
     distribution: str = "normal",
 ) -> VarianceContributions:
-    """c_k = σ_k² ‖J_k‖² / Σ_m σ_m² ‖J_m‖² (percent) at one pose under a scheme.
+    """Each parameter's share c_k of trace(Σ) = E‖e‖² (percent) at one pose under a scheme.
+
+    Independent parameters: ``c_k = σ_k² ‖J_k‖² / Σ_m σ_m² ‖J_m‖²``.
 
     With ``[[correlations]]`` in the model, ``trace(Σ) = Σ_km σ_k σ_m C_km J_k·J_m`` and
     parameter ``k`` gets its row of that sum, ``c_k ∝ σ_k Σ_m C_km σ_m J_k·J_m`` (the
