@@ -284,6 +284,15 @@ def test_variance_contributions_take_the_correlations(shoe_last_dict: dict, shoe
             for k in range(len(params))]
     assert [vc.by_parameter[p] for p in params] == pytest.approx(list(100.0 * np.array(rows) / np.trace(cov)),
                                                                  rel=1e-9, abs=1e-12)
+    # Strongly anti-correlated partners cancel: a share goes negative, still summing to the
+    # trace, and the ranking goes by size, so that it is not pushed to the end.
+    anti = shoe(shoe_last_dict, [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": -0.95}])
+    av = sensitivity.variance_contributions(anti, "1", SHOE_POSE, "primary")
+    assert av.by_parameter["o-a1.pos.az"] < 0
+    assert av.total == pytest.approx(np.trace(synthesis.covariance(anti, "primary", station="1", pose=SHOE_POSE)),
+                                     rel=1e-12)
+    sizes = [abs(v) for _, v in av.ranking()]
+    assert sizes == sorted(sizes, reverse=True) and len(sizes) == len(params)
     # A coefficient of zero gives the independent shares exactly.
     zero = shoe(shoe_last_dict, [{**g, "coefficient": 0.0} for g in GROUPS_SHOE])
     assert sensitivity.variance_contributions(zero, "1", SHOE_POSE, "primary").by_parameter == plain.by_parameter

@@ -521,8 +521,12 @@ class VarianceContributions:
     ungoverned: list[str]
 
     def ranking(self, top: int | None = None) -> list[tuple[str, float]]:
-        """Parameters by contribution, largest first."""
-        return ranking(self.by_parameter, top, by="value")
+        """Parameters by the size of their share, largest first.
+
+        Without correlations every share is positive; with them a negative share (partners
+        that cancel part of the parameter's error) ranks by its magnitude.
+        """
+        return ranking(self.by_parameter, top)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready data keyed by names."""
