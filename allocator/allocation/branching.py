@@ -20,11 +20,11 @@ probability, as in :mod:`allocator.allocation.lattice` (the box is empty when ``
 fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``), then
 its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
 the box's optimum; one that fails (by less than its tangent row can separate) has its
-up-cone split off as in the lattice search. Otherwise the search
-branches at the mean of a fractional component's LP grades: of the two components whose
-LP weights straddle the widest cost ranges, the one whose children's LP bounds rise most
-(strong branching; the children enter with those bounds). Boxes go best bound first, so at a time limit the smallest open bound is a
-certified lower bound.
+up-cone split off as in the lattice search. Otherwise the search branches at the mean of
+a fractional component's LP grades: of the two components whose LP weights straddle the
+widest cost ranges, the one whose children's LP bounds rise most (strong branching; the
+children enter with those bounds). Boxes go best bound first, so at a time limit the
+smallest open bound is a certified lower bound.
 
 Rows that stay slack are dropped from the LP after a while (they remain valid; they are
 only not needed), so that a solve keeps to a few hundred rows.

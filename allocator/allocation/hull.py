@@ -184,7 +184,7 @@ def grid_weight_bounds(target: float, radius: float) -> tuple[np.ndarray, np.nda
     """
     target = float(target)
     held = _shipped().get(_grid_index(target)) if target >= 0.01 else None
-    bound = _table(grid_target(target)) if held is None or len(held) != len(WEIGHTS) else held
+    bound = _table(grid_target(target)) if held is None else held
     return WEIGHTS, bound * float(radius) ** 2
 
 

@@ -1,8 +1,8 @@
-"""Exact least-cost allocation on a persistent HiGHS master with hull and no-good cuts.
+"""Exact least-cost allocation on a persistent HiGHS master with hull, tangent and no-good cuts.
 
 The master is one HiGHS model kept for the whole search (``highspy``): one-hot binaries
-per component and grade, and cut rows added as they are found, never rebuilt. Two cut
-families, both valid for every assignment that meets the target:
+per component and grade, and cut rows added as they are found, never rebuilt. Three cut
+families, all valid for every assignment that meets the target:
 
 - *hull cuts* ``tr(W Σ_i) ≤ h(w)`` (:mod:`allocator.allocation.hull`), the linear
   outer description of the set of covariances whose ball probability reaches the
@@ -19,9 +19,10 @@ families, both valid for every assignment that meets the target:
 Each master solve is a lower bound on the least cost (the master is a relaxation), and
 each failing candidate is repaired into a passing assignment (tighten greedily, then
 loosen greedily), which is an upper bound; it is handed to the next master solve as its
-starting solution, so that HiGHS prunes with it from the first node. The search stops when the master's candidate
-passes (it is then optimal) or the lower bound reaches the incumbent's cost; at the time
-limit it returns the incumbent with its certified lower bound and gap.
+starting solution, so that HiGHS prunes with it from the first node. The search stops
+when the master's candidate passes (it is then optimal) or the lower bound reaches the
+incumbent's cost; at the time limit it returns the incumbent with its certified lower
+bound and gap.
 
 With ``every_solution=True`` every integer-feasible point HiGHS stores on its way to a
 master optimum is checked too, through its MIP solution callback, and the failing ones
