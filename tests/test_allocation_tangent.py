@@ -304,3 +304,71 @@ def test_a_limit_shorter_than_the_root_still_returns_a_finite_certified_bound() 
     assert res.status == "time_limit" and not res.optimal
     floor = sum(float(np.min(c)) for c in problem.costs)
     assert floor - 1e-9 <= res.lower_bound <= res.cost and np.isfinite(res.gap)
+
+
+def _rank_two(problem: AllocationProblem) -> AllocationProblem:
+    # Component 0's parameters no longer scale alike with its grade (e.g. a straightness and
+    # a parallelism table): its log-variances span two directions.
+    var = [v.copy() for v in problem.variances]
+    own = np.flatnonzero(var[0][-1] > 0)
+    var[0][:, own[0]] *= np.linspace(1.0, 4.0, len(var[0])) ** 2
+    return dataclasses.replace(problem, variances=tuple(var))
+
+
+@pytest.mark.parametrize("variant", ["plain", "zero grade", "shared parameter", "rank two"])
+def test_rows_over_aux_columns_give_the_bounds_of_the_one_hot_rows(variant: str, monkeypatch) -> None:
+    from allocator.allocation import branching
+
+    compared = 0
+    for seed in range(12):
+        problem = random_problem(9400 + seed, n_parameters=(8, 16), n_components=(3, 6), n_grades=(3, 7),
+                                 n_constraints=(1, 4), monotone_costs=True, infeasible_fraction=0.0)
+        problem = {"zero grade": _with_zero_grade, "shared parameter": _with_shared_parameter,
+                   "rank two": _rank_two}.get(variant, lambda p: p)(problem)
+        rng = np.random.default_rng(seed)
+        lo0, hi0 = problem.tightest(), np.array(problem.n_grades) - 1
+        boxes = [(lo0, hi0)]
+        for _ in range(6):
+            lo = np.minimum(lo0 + rng.integers(0, 2, problem.n_components), hi0)
+            boxes.append((lo, np.maximum(hi0 - rng.integers(0, 3, problem.n_components), lo)))
+        values = {}
+        for sparse in (True, False):
+            monkeypatch.setattr(branching, "_SPARSE", sparse)
+            lp = branching._CutLP(problem, problem.tightest())
+            if sparse and variant == "plain":
+                assert lp.compressed["hull"].all()  # a component's variances scale by grade
+            root = lp.bound(lo0, hi0, 8)
+            # The same rows in both forms: the separation adds cuts at the LP points found.
+            values[sparse] = [root[0]] + [lp.probe(lo, hi) for lo, hi in boxes]
+        got, want = np.array(values[True]), np.array(values[False])
+        finite = np.isfinite(want)
+        assert np.array_equal(finite, np.isfinite(got)) and np.array_equal(np.isinf(got), np.isinf(want))
+        assert np.allclose(got[finite], want[finite], rtol=1e-6, atol=1e-9), f"seed {seed}"
+        compared += int(finite.sum())
+    assert compared >= 40
+
+
+def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
+    from allocator.allocation import branching
+
+    checked = held = 0
+    for seed in range(10):
+        problem = random_problem(9500 + seed, n_parameters=(8, 16), n_components=(3, 6), n_grades=(3, 7),
+                                 n_constraints=(1, 4), monotone_costs=True, infeasible_fraction=0.0)
+        lp = branching._CutLP(problem, problem.tightest())
+        lo, hi = problem.tightest(), np.array(problem.n_grades) - 1
+        value, x, reduced = lp.bound(lo, hi, 8)
+        forced = branching._forcing_costs(x, reduced, problem.offsets)
+        for j in range(problem.n_components):
+            for g in range(lo[j], hi[j] + 1):
+                col = problem.offsets[j] + g
+                if x[col] > 1e-9:
+                    continue
+                flo, fhi = lo.copy(), hi.copy()
+                flo[j] = fhi[j] = g
+                got = lp.probe(flo, fhi)
+                assert got >= value + forced[col] - 1e-6 * max(1.0, abs(value)), f"seed {seed}, {j}, {g}"
+                checked += 1
+                held += bool(forced[col] > reduced[col] + 1e-9)
+    assert checked >= 50
+    assert held >= 5  # grades held at 1 add to the others' forcing costs

@@ -74,6 +74,9 @@ _REPAIR_EVERY = 8
 # in all, against 7 of 10 in 46 s for the widest spread alone; 4 and 8 cost more in LP
 # solves than they saved in boxes; pseudo-costs from the probes chose worse splits.)
 _STRONG = 2
+# Cut rows over per-component aux columns instead of the one-hot columns (see
+# _CutLP._open_aux; 20 × 6, seeds 0–19 at 10 s, same boxes: 8.3 against 10.9 ms a box).
+_SPARSE = True
 
 
 class _CutLP(OneHotLP):
@@ -85,6 +88,7 @@ class _CutLP(OneHotLP):
 
     def __init__(self, problem: AllocationProblem, incumbent: np.ndarray, tangent_rows: bool = True) -> None:
         self._open(problem)
+        self._open_aux(problem)
         # Per cut row: whether it is a tangent row (only those are dropped), solves slack.
         self.is_tangent = np.zeros(0, dtype=bool)
         self.idle = np.zeros(0, dtype=np.int64)
@@ -100,13 +104,84 @@ class _CutLP(OneHotLP):
                 self._add(a, b, "tangent")
         self.solves = 0
 
+    def _open_aux(self, problem: AllocationProblem) -> None:
+        """Aux columns ``y = Qᵀ x_j`` per component and row kind, so that cut rows are sparse.
+
+        A cut row is dense in the one-hot columns (every grade of every component), and
+        HiGHS's time per solve grows with the rows' nonzeros, not with its simplex
+        iterations (a re-solve without a single iteration cost 0.7 ms on 20 components
+        × ~150 rows, against 0.18 ms with the rows over one aux column per component).
+        A tangent row's coefficients over component ``j``'s grades are a constant plus a
+        combination of its centred log-variance columns, a hull row's a combination of
+        its variance columns; each span gets an orthonormal basis ``Q`` (usually of
+        rank 1: a grade scales all the component's variances alike), and ``a_jᵀ x_j =
+        mean(a_j) + (Qᵀ a_j)ᵀ y`` on the one-hot rows.
+        """
+        h, n, offsets = self.h, self.n, problem.offsets
+        J = problem.n_components
+        self.sizes = np.diff(offsets)
+        # Per row kind: the block-diagonal basis (n, R), each component's aux columns'
+        # range in it, and which components are compressed.
+        self.basis: dict[str, np.ndarray] = {}
+        self.aux_range: dict[str, np.ndarray] = {}
+        self.compressed: dict[str, np.ndarray] = {}
+        column = n
+        for kind in ("tangent", "hull"):
+            blocks, ranges, on = [], np.zeros(J + 1, dtype=np.int64), np.zeros(J, dtype=bool)
+            for j, var in enumerate(problem.variances):
+                own = var[:, (var > 0).any(axis=0)]
+                span = np.log(np.where(own > 0, own, 1.0)) if kind == "tangent" else own
+                span = span - span.mean(axis=0)
+                q = np.zeros((len(var), 0))
+                if span.size:
+                    u, sv, _ = np.linalg.svd(span, full_matrices=False)
+                    q = u[:, sv > 1e-10 * max(float(sv.max()), 1e-300)]
+                if not _SPARSE or q.shape[1] == 0 or q.shape[1] >= len(var) - 1:
+                    q = np.zeros((len(var), 0))  # nothing to gain: the row keeps the one-hot columns
+                on[j] = q.shape[1] > 0
+                r = q.shape[1]
+                cols = np.arange(column, column + r, dtype=np.int32)
+                if r:
+                    h.addVars(r, np.full(r, -self.hs.kHighsInf), np.full(r, self.hs.kHighsInf))
+                    grades = np.arange(offsets[j], offsets[j + 1], dtype=np.int32)
+                    for t in range(r):
+                        idx = np.concatenate([grades, cols[t:t + 1]])
+                        h.addRow(0.0, 0.0, len(idx), idx, np.concatenate([q[:, t], [-1.0]]))
+                blocks.append(q)
+                ranges[j + 1] = ranges[j] + r
+                column += r
+            basis = np.zeros((n, int(ranges[-1])))
+            for j, q in enumerate(blocks):
+                basis[offsets[j]:offsets[j + 1], ranges[j]:ranges[j + 1]] = q
+            self.basis[kind], self.aux_range[kind], self.compressed[kind] = basis, ranges, on
+        self.aux_start = {"tangent": n, "hull": n + int(self.aux_range["tangent"][-1])}
+        self.fixed_rows = int(h.getNumRow())
+
     def _add(self, row: np.ndarray, rhs: float, kind: str) -> None:
-        scale = float(np.abs(row).max())
+        """Add ``row · x ≤ rhs``, over the aux columns where the row lies in their span."""
+        offsets, sizes = self.problem.offsets, self.sizes
+        basis, on = self.basis[kind], self.compressed[kind]
+        mean = np.add.reduceat(row, offsets[:-1]) / sizes
+        beta = basis.T @ row  # Q ⟂ 1, so Qᵀ(a − mean) = Qᵀa
+        residual = np.abs(row - np.repeat(mean, sizes) - basis @ beta)
+        worst = np.maximum.reduceat(residual, offsets[:-1])
+        largest = np.maximum.reduceat(np.abs(row), offsets[:-1])
+        # A residual at rounding level is moved to the right-hand side (one grade per
+        # component with x ∈ [0, 1], so it shifts the row by at most its largest entry); a
+        # larger one (a grade of variance zero in a tangent row) keeps the one-hot columns.
+        fit = on & (worst <= 1e-9 * np.maximum(largest, 1e-300))
+        rhs = float(rhs - mean[fit].sum() + worst[fit].sum())
+        dense = np.repeat(~fit, sizes)
+        ranges = self.aux_range[kind]
+        aux = np.repeat(fit, np.diff(ranges))
+        idx = np.concatenate([np.flatnonzero(dense), self.aux_start[kind] + np.flatnonzero(aux)])
+        val = np.concatenate([row[dense], beta[aux]])
+        keep = val != 0.0
+        idx, val = idx[keep].astype(np.int32), val[keep].astype(float)
+        scale = float(np.abs(val).max()) if len(val) else 0.0
         if not scale > 0:
             return
-        row, rhs = row / scale, rhs / scale
-        nz = np.flatnonzero(row)
-        self.h.addRow(-self.hs.kHighsInf, rhs, len(nz), nz.astype(np.int32), row[nz].astype(float))
+        self.h.addRow(-self.hs.kHighsInf, rhs / scale, len(idx), idx, val / scale)
         self.is_tangent = np.append(self.is_tangent, kind == "tangent")
         self.idle = np.append(self.idle, 0)
         self.added[kind] += 1
@@ -138,11 +213,11 @@ class _CutLP(OneHotLP):
         return tc.cuts(point, tolerance=0.0, groups=failing) or tc.cuts(x, tolerance=_VIOLATION, groups=failing)
 
     def _purge(self) -> None:
-        dual = np.asarray(self.h.getSolution().row_dual)[self.J:]
+        dual = np.asarray(self.h.getSolution().row_dual)[self.fixed_rows:]
         idle = np.where(np.abs(dual) > 1e-12, 0, self.idle + 1)
         drop = np.flatnonzero(self.is_tangent & (idle > _MAX_IDLE))
         if len(drop):
-            rows = (drop + self.J).astype(np.int32)
+            rows = (drop + self.fixed_rows).astype(np.int32)
             self.h.deleteRows(len(rows), rows)
             keep = np.ones(len(idle), dtype=bool)
             keep[drop] = False
@@ -171,8 +246,8 @@ class _CutLP(OneHotLP):
                 return -math.inf, None, None
             value = float(self.h.getInfo().objective_function_value)
             sol = self.h.getSolution()
-            x = np.asarray(sol.col_value).copy()
-            reduced = np.asarray(sol.col_dual).copy()
+            x = np.asarray(sol.col_value)[:self.n].copy()
+            reduced = np.asarray(sol.col_dual)[:self.n].copy()
             self._purge()
             if round_ == rounds or time.perf_counter() >= deadline:
                 break
@@ -204,6 +279,19 @@ class _CutLP(OneHotLP):
     @property
     def rows(self) -> int:
         return len(self.idle)
+
+
+def _forcing_costs(x: np.ndarray, reduced: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Per one-hot column, a lower bound on the LP bound's rise when its grade is forced.
+
+    LP duality gives ``c·x' ≥ z + Σ_{x_g = 0} d_g x'_g + Σ_{x_g = 1} |d_g| (1 − x'_g)`` for
+    every ``x'`` of the box (``d`` the reduced costs). Forcing a grade at 0 sets its
+    component's other grades to 0, so a grade held at its upper bound 1 (``d ≤ 0``) adds
+    its ``|d|`` too. (A dual solution in which that grade is basic carries the same amount
+    in the component's row dual; the aux rows make HiGHS return the other kind.)
+    """
+    held = np.where((x > 1.0 - 1e-9) & (reduced < 0), -reduced, 0.0)
+    return reduced + np.repeat(np.add.reduceat(held, offsets[:-1]), np.diff(offsets))
 
 
 def _push_split(heap: list, tie, value: float, lo: np.ndarray, hi: np.ndarray, j: int, split: int,
@@ -334,13 +422,14 @@ def tangent_search(
         # reduce_box in the children.
         # The reduced costs belong to the LP's own optimum, not to the inherited bound.
         room = best_cost - lp_value + _LP_TOLERANCE * max(1.0, abs(best_cost))
+        forced = _forcing_costs(x, reduced, offsets)
         lo_moved = False
         for j in range(J):
             a, b = int(lo[j]), int(hi[j])
             col = offsets[j]
-            while a < b and x[col + a] < 1e-9 and reduced[col + a] > room:
+            while a < b and x[col + a] < 1e-9 and forced[col + a] > room:
                 a += 1
-            while b > a and x[col + b] < 1e-9 and reduced[col + b] > room:
+            while b > a and x[col + b] < 1e-9 and forced[col + b] > room:
                 b -= 1
             lo_moved |= a != lo[j]
             lo[j], hi[j] = a, b
