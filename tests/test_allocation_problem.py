@@ -128,3 +128,13 @@ def test_problem_is_frozen() -> None:
     p = _small()
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.target = 0.7  # type: ignore[misc]
+
+
+def test_probabilities_are_the_checked_ball_probabilities_bit_for_bit() -> None:
+    for seed in range(30):
+        problem = random_problem(seed, n_components=(2, 8), n_constraints=(1, 6))
+        points = np.random.default_rng(seed).integers(0, np.array(problem.n_grades), size=(50, problem.n_components))
+        cov = problem.covariances(points).reshape(-1, 3, 3)
+        want = np.asarray(ball_probability(cov, problem.radius)).reshape(50, -1)
+        assert np.array_equal(problem.probabilities(points), want)
+        assert np.array_equal(problem.probabilities(points[0]), want[0])

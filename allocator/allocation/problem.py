@@ -28,7 +28,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from allocator.errors import ModelError
-from allocator.prob import ball_probability
+from allocator.prob.gchisq import unchecked_ball_probability
 
 __all__ = ["AllocationProblem"]
 
@@ -323,7 +323,10 @@ class AllocationProblem:
         """``P(‖e_i‖ ≤ radius)`` per constraint: ``(m,)`` for one assignment, ``(b, m)`` for a batch."""
         cov = self.covariances(indices)
         flat = cov.reshape(-1, 3, 3)
-        p = np.asarray(ball_probability(flat, self.radius), dtype=float)
+        # The covariances are sums of the blocks J D Jᵀ checked when the problem was made, so
+        # ball_probability's input checks (a third of its time in the searches) are skipped;
+        # the values are the same bits.
+        p = unchecked_ball_probability(np.ascontiguousarray(flat, dtype=float), float(self.radius))
         return p.reshape(cov.shape[:-2])
 
     def combine(self, probabilities: np.ndarray) -> np.ndarray:
