@@ -44,6 +44,7 @@ from allocator.allocation.lattice import OneHotLP, _minimal_failing, hull_rows, 
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.allocation.tangent import TangentCuts
+from allocator.errors import SolverError
 
 __all__ = ["tangent_search"]
 
@@ -92,6 +93,9 @@ class _CutLP(OneHotLP):
         # Per cut row: whether it is a tangent row (only those are dropped), solves slack.
         self.is_tangent = np.zeros(0, dtype=bool)
         self.idle = np.zeros(0, dtype=np.int64)
+        # The tangent rows as added (one-hot coefficients, right-hand side), in row order:
+        # a helper process's LP starts from them.
+        self.records: list[tuple[np.ndarray, float]] = []
         self.tangent = TangentCuts(problem)
         self.added = {"hull": 0, "tangent": 0}
         self.dropped = 0
@@ -161,6 +165,7 @@ class _CutLP(OneHotLP):
         """Add ``row · x ≤ rhs``, over the aux columns where the row lies in their span."""
         offsets, sizes = self.problem.offsets, self.sizes
         basis, on = self.basis[kind], self.compressed[kind]
+        original = rhs
         mean = np.add.reduceat(row, offsets[:-1]) / sizes
         beta = basis.T @ row  # Q ⟂ 1, so Qᵀ(a − mean) = Qᵀa
         residual = np.abs(row - np.repeat(mean, sizes) - basis @ beta)
@@ -182,6 +187,8 @@ class _CutLP(OneHotLP):
         if not scale > 0:
             return
         self.h.addRow(-self.hs.kHighsInf, rhs / scale, len(idx), idx, val / scale)
+        if kind == "tangent":
+            self.records.append((row, float(original)))
         self.is_tangent = np.append(self.is_tangent, kind == "tangent")
         self.idle = np.append(self.idle, 0)
         self.added[kind] += 1
@@ -221,6 +228,8 @@ class _CutLP(OneHotLP):
             self.h.deleteRows(len(rows), rows)
             keep = np.ones(len(idle), dtype=bool)
             keep[drop] = False
+            tangent_kept = keep[self.is_tangent]
+            self.records = [r for r, k in zip(self.records, tangent_kept) if k]
             idle, self.is_tangent = idle[keep], self.is_tangent[keep]
             self.dropped += len(drop)
         self.idle = idle
@@ -294,17 +303,6 @@ def _forcing_costs(x: np.ndarray, reduced: np.ndarray, offsets: np.ndarray) -> n
     return reduced + np.repeat(np.add.reduceat(held, offsets[:-1]), np.diff(offsets))
 
 
-def _push_split(heap: list, tie, value: float, lo: np.ndarray, hi: np.ndarray, j: int, split: int,
-                lo_moved: bool) -> None:
-    """Push the two halves ``g_j ≤ split`` and ``g_j > split`` of a box."""
-    left_hi = hi.copy()
-    left_hi[j] = split
-    right_lo = lo.copy()
-    right_lo[j] = split + 1
-    heapq.heappush(heap, (value, next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
-    heapq.heappush(heap, (value, next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
-
-
 def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray:
     """Per component, the LP's mean absolute cost deviation from its mean cost.
 
@@ -316,106 +314,78 @@ def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray
     return np.array([float(s @ np.abs(c - s @ c)) for s, c in zip(segs, costs)])
 
 
-def tangent_search(
-    problem: AllocationProblem,
-    *,
-    time_limit: float = 60.0,
-    progress: Progress | None = None,
-) -> AllocationResult:
-    """Least-cost assignment with ``min`` group value ``≥ target`` by LP branch and bound.
+Box = tuple[float, np.ndarray, np.ndarray, int, bool]
+"""An open box: bound, ``lo``, ``hi``, separation rounds, and whether ``lo`` moved since
+its last reduction (the reduction depends on ``lo`` only, so a child that keeps it skips it)."""
 
-    The caller has checked that the tightest grades meet the target.
 
-    Parameters
-    ----------
-    problem
-        The allocation problem.
-    time_limit
-        Wall-clock limit (s).
-    progress
-        Called about twice a second with ``elapsed_s``, ``lower_bound``, ``upper_bound``,
-        ``nodes``, ``open``, ``evaluations``, ``master_solves`` (LP solves) and ``cuts``.
+class _Expander:
+    """Expands one box at a time: reduction, cheapest point, LP bound, fixing, branching.
 
-    Returns
-    -------
-    AllocationResult
-        ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
-        the certified ``lower_bound`` and the ``gap``.
+    The search's own process holds one, and each helper process
+    (:mod:`allocator.allocation.workers`) another over its own LP.
     """
-    from allocator.allocation.search import _repair
 
-    start = time.perf_counter()
-    target = problem.target
-    n_grades = np.array(problem.n_grades, dtype=np.int64)
-    J = problem.n_components
-    offsets = problem.offsets
-    costs = problem.costs
-    evaluations = 0
+    def __init__(self, problem: AllocationProblem, lp: _CutLP) -> None:
+        self.problem, self.lp = problem, lp
+        self.evaluations = 0
+        J = problem.n_components
+        self.grade_range = np.arange(max(problem.n_grades))
+        self.plain = np.full((J, len(self.grade_range)), np.inf)
+        for j, c in enumerate(problem.costs):
+            self.plain[j, :len(c)] = c
 
-    def passes(points: np.ndarray) -> np.ndarray:
-        nonlocal evaluations
-        evaluations += len(points)
-        return np.atleast_1d(problem.min_probability(points)) >= target
+    def passes(self, points: np.ndarray) -> np.ndarray:
+        self.evaluations += len(points)
+        return np.atleast_1d(self.problem.min_probability(points)) >= self.problem.target
 
-    cheapest = np.array([int(np.argmin(c)) for c in costs], dtype=np.int64)
-    best = _repair(problem, cheapest)
-    best_cost = float(problem.cost(best))
-    lp = _CutLP(problem, best)
+    def expand(self, box: Box, best_cost: float, repair: bool, deadline: float
+               ) -> tuple[list[Box], list[np.ndarray]]:
+        """The children of ``box`` and the assignments that passed in it.
 
-    def close(bound: float) -> bool:
-        return bound >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+        ``best_cost`` is the incumbent's cost (lowered here by what the box finds);
+        ``repair`` asks for the rounded LP optimum to be repaired into a candidate.
+        """
+        from allocator.allocation.search import _repair
 
-    def consider(point: np.ndarray) -> None:
-        nonlocal best, best_cost
-        cost = float(problem.cost(point))
-        if cost < best_cost:
-            best, best_cost = point.copy(), cost
+        problem, lp, passes = self.problem, self.lp, self.passes
+        J, offsets, costs = problem.n_components, problem.offsets, problem.costs
+        bound, lo, hi, rounds, moved = box
+        lo, hi = lo.copy(), hi.copy()
+        children: list[Box] = []
+        found: list[np.ndarray] = []
 
-    # Open boxes (bound, tie, lo, hi, separation rounds, whether lo moved since its last
-    # reduction: the reduction depends on lo only, so a child that keeps lo skips it).
-    heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
-    tie = itertools.count()
-    # Every assignment costs at least the sum of the components' cheapest grades.
-    floor = float(sum(float(np.min(c)) for c in costs))
-    heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
-    deadline = start + time_limit
-    nodes = 0
-    status = "optimal"
-    last_report = start
-    grade_range = np.arange(max(problem.n_grades))
-    plain = np.full((J, len(grade_range)), np.inf)
-    for j, c in enumerate(costs):
-        plain[j, :len(c)] = c
-    while heap:
-        if time.perf_counter() - start >= time_limit:
-            status = "time_limit"
-            break
-        bound, _, lo, hi, rounds, moved = heapq.heappop(heap)
-        if close(bound):
-            heap.clear()
-            break
-        nodes += 1
+        def close(value: float) -> bool:
+            return value >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+
+        def consider(point: np.ndarray) -> None:
+            nonlocal best_cost
+            found.append(point.copy())
+            best_cost = min(best_cost, float(problem.cost(point)))
+
         if moved and not reduce_box(lo, hi, passes):
-            continue
-        inside = (grade_range[None, :] >= lo[:, None]) & (grade_range[None, :] <= hi[:, None])
-        x_cheap = np.argmin(np.where(inside, plain, np.inf), axis=1).astype(np.int64)
+            return children, found
+        inside = (self.grade_range[None, :] >= lo[:, None]) & (self.grade_range[None, :] <= hi[:, None])
+        x_cheap = np.argmin(np.where(inside, self.plain, np.inf), axis=1).astype(np.int64)
         if passes(x_cheap[None, :])[0]:
             consider(x_cheap)  # the box's least cost
-            continue
+            return children, found
         out = lp.bound(lo, hi, rounds, deadline)
         if out is None:
-            continue
+            return children, found
         lp_value, x, reduced = out
         value = max(lp_value, bound)
         if close(value):
-            continue
+            return children, found
         if x is None:
             # No LP optimum to branch on: halve the widest range. (It has two grades at
             # least: with every range a single grade the box is its cheapest point, which
             # failed, although lo passed.)
             j = int(np.argmax(hi - lo))
-            _push_split(heap, tie, value, lo, hi, j, int(lo[j] + hi[j]) // 2, False)
-            continue
+            left_hi, right_lo = hi.copy(), lo.copy()
+            left_hi[j] = right_lo[j] = int(lo[j] + hi[j]) // 2
+            right_lo[j] += 1
+            return [(value, lo, left_hi, _NODE_ROUNDS, False), (value, right_lo, hi, _NODE_ROUNDS, True)], found
         # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
         # by at least its reduced cost; grades that would reach the incumbent leave the range
         # (from its ends, so that it stays a range). A raised lo is checked again by
@@ -448,18 +418,17 @@ def tangent_search(
                 for k in np.flatnonzero(y > lo):
                     child_hi = hi.copy()
                     child_hi[k] = y[k] - 1
-                    heapq.heappush(heap, (value, next(tie), lo.copy(), child_hi, _NODE_ROUNDS,
-                                          lo_moved or not first))
+                    children.append((value, lo.copy(), child_hi, _NODE_ROUNDS, lo_moved or not first))
                     lo[k] = y[k]
                     first = False
-                continue
+                return children, found
             consider(rounded)
             if float(problem.cost(rounded)) <= lp_value + 2.0 * _LP_TOLERANCE * max(1.0, abs(lp_value)):
-                continue  # integral LP optimum that passes: the box's optimum
+                return children, found  # integral LP optimum that passes: the box's optimum
             # Integral only to within 1e-6 and dearer than the bound: branch on the
             # component whose weight is least concentrated.
             fractional = np.array([int(np.argmin([sg.max() for sg in segs]))])
-        if nodes % _REPAIR_EVERY == 1:
+        if repair:
             consider(_repair(problem, np.clip(rounded, lo, hi)))
         # Strong branching over the widest-spread candidates: the split whose children's
         # LP bounds (rows as they stand) rise most, by the product of the two rises; the
@@ -477,15 +446,131 @@ def tangent_search(
                 best_score, choice = score, (left_hi, right_lo, left, right)
         left_hi, right_lo, left, right = choice
         if not close(left):
-            heapq.heappush(heap, (max(value, left), next(tie), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
+            children.append((max(value, left), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
         if not close(right):
-            heapq.heappush(heap, (max(value, right), next(tie), right_lo, hi.copy(), _NODE_ROUNDS, True))
-        now = time.perf_counter()
-        if progress is not None and now - last_report >= _REPORT_EVERY:
-            last_report = now
-            progress({"elapsed_s": now - start, "lower_bound": min(best_cost, heap[0][0]),
-                      "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "evaluations": evaluations,
-                      "master_solves": lp.solves, "cuts": dict(lp.added)})
+            children.append((max(value, right), right_lo, hi.copy(), _NODE_ROUNDS, True))
+        return children, found
+
+    def stats(self) -> tuple[int, dict[str, int], int]:
+        """LP solves, cuts added by kind, and exact evaluations so far."""
+        return self.lp.solves, dict(self.lp.added), self.evaluations
+
+
+def tangent_search(
+    problem: AllocationProblem,
+    *,
+    time_limit: float = 60.0,
+    progress: Progress | None = None,
+    workers: int = 1,
+) -> AllocationResult:
+    """Least-cost assignment with ``min`` group value ``≥ target`` by LP branch and bound.
+
+    The caller has checked that the tightest grades meet the target.
+
+    Parameters
+    ----------
+    problem
+        The allocation problem.
+    time_limit
+        Wall-clock limit (s).
+    progress
+        Called about twice a second with ``elapsed_s``, ``lower_bound``, ``upper_bound``,
+        ``nodes``, ``open``, ``evaluations``, ``master_solves`` (LP solves) and ``cuts``.
+    workers
+        Processes that expand boxes: with ``k > 1``, ``k − 1`` helper processes (forked
+        after the root box, each with its own LP holding the root's cuts) expand one of
+        the ``k`` best open boxes each while this process expands the first. The rounds
+        are synchronous, so the result does not depend on timing (except at the limit).
+
+    Returns
+    -------
+    AllocationResult
+        ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
+        the certified ``lower_bound`` and the ``gap``.
+    """
+    from allocator.allocation.search import _repair
+    from allocator.allocation.workers import BoxPool, can_fork
+
+    if workers > 1 and not can_fork():
+        raise SolverError("tangent search: workers > 1 needs processes started by fork, which this platform "
+                          "does not offer; allowed: workers = 1")
+    start = time.perf_counter()
+    target = problem.target
+    n_grades = np.array(problem.n_grades, dtype=np.int64)
+    costs = problem.costs
+
+    cheapest = np.array([int(np.argmin(c)) for c in costs], dtype=np.int64)
+    best = _repair(problem, cheapest)
+    best_cost = float(problem.cost(best))
+    lp = _CutLP(problem, best)
+    first_incumbent = best.copy()
+    expander = _Expander(problem, lp)
+
+    def close(bound: float) -> bool:
+        return bound >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+
+    heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
+    tie = itertools.count()
+    # Every assignment costs at least the sum of the components' cheapest grades.
+    floor = float(sum(float(np.min(c)) for c in costs))
+    heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
+    deadline = start + time_limit
+    nodes = 0
+    status = "optimal"
+    last_report = start
+    pool: BoxPool | None = None
+    helper_stats: list[tuple[int, dict[str, int], int]] = []
+
+    def totals() -> tuple[int, dict[str, int], int]:
+        parts = [expander.stats()] + (pool.stats() if pool is not None else helper_stats)
+        added: dict[str, int] = {}
+        for _, cuts, _ in parts:
+            for kind, count in cuts.items():
+                added[kind] = added.get(kind, 0) + count
+        return sum(p[0] for p in parts), added, sum(p[2] for p in parts)
+
+    try:
+        while heap:
+            if time.perf_counter() - start >= time_limit:
+                status = "time_limit"
+                break
+            batch: list[tuple[Box, bool]] = []
+            while heap and len(batch) < (1 if pool is None else pool.size + 1):
+                bound, _, lo, hi, rounds, moved = heapq.heappop(heap)
+                if close(bound):
+                    heap.clear()  # best bound first: every other box is closed too
+                    break
+                nodes += 1
+                batch.append(((bound, lo, hi, rounds, moved), nodes % _REPAIR_EVERY == 1))
+            if not batch:
+                break
+            if pool is not None:
+                pool.submit(batch[1:], best_cost, deadline)
+            results = [expander.expand(batch[0][0], best_cost, batch[0][1], deadline)]
+            if pool is not None:
+                results += pool.collect()
+            for _, found in results:
+                for point in found:
+                    cost = float(problem.cost(point))
+                    if cost < best_cost:
+                        best, best_cost = point.copy(), cost
+            for children, _ in results:
+                for child in children:
+                    if not close(child[0]):
+                        heapq.heappush(heap, (child[0], next(tie)) + child[1:])
+            if workers > 1 and pool is None and heap and time.perf_counter() < deadline:
+                pool = BoxPool(problem, lp, first_incumbent, workers - 1)
+            now = time.perf_counter()
+            if progress is not None and heap and now - last_report >= _REPORT_EVERY:
+                last_report = now
+                solves, added, evaluations = totals()
+                progress({"elapsed_s": now - start, "lower_bound": min(best_cost, heap[0][0]),
+                          "upper_bound": best_cost, "nodes": nodes, "open": len(heap),
+                          "evaluations": evaluations, "master_solves": solves, "cuts": added})
+    finally:
+        if pool is not None:
+            helper_stats = pool.close()
+            pool = None
 
     if status == "time_limit" and not heap:
         status = "optimal"
@@ -493,14 +578,15 @@ def tangent_search(
     optimal = status == "optimal"
     probs = problem.probabilities(best)
     gap = 0.0 if optimal else (best_cost - lower) / max(abs(best_cost), 1e-12)
+    solves, added, _ = totals()
     return AllocationResult(
         grades=problem.grades_of(best),
         cost=best_cost,
         probability=float(problem.combine(probs).min()),
         probabilities=dict(zip(problem.constraint_names, map(float, probs))),
         optimal=optimal,
-        iterations=lp.solves,
-        cuts=dict(lp.added),
+        iterations=solves,
+        cuts=added,
         solve_time_s=time.perf_counter() - start,
         solver="tangent-bb",
         status=status,

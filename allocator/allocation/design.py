@@ -263,6 +263,7 @@ def allocate(
     certify_boxes: int = 200_000,
     yield_target: float | None = None,
     method: str = "auto",
+    workers: int = 1,
 ) -> Design:
     """The cheapest grades with ``P(e_v ≤ radius) ≥ target``, proven optimal.
 
@@ -309,6 +310,9 @@ def allocate(
         default keeps the persistent HiGHS master, whose cuts carry over between pose
         rounds; ``"tangent"`` or ``"lattice"`` start each round afresh, and prove large
         problems where every component acts on most constraints sooner.
+    workers
+        Processes for the tangent branch and bound: :func:`allocator.allocation.solve`'s
+        ``workers``.
 
     Notes
     -----
@@ -334,7 +338,7 @@ def allocate(
     if yield_target is not None:
         return _allocate_yield(machine, yield_target=yield_target, radius=radius, stations=stations, grades=grades,
                                reference=reference, solver=solver, method=method, time_limit=time_limit,
-                               mc_samples=mc_samples,
+                               workers=workers, mc_samples=mc_samples,
                                seed=seed, with_relaxation=with_relaxation, max_rounds=max_rounds, grid=grid,
                                progress=progress, refused={"poses": poses, "angle_limit": angle_limit,
                                                            "certify": certify or None})
@@ -377,7 +381,8 @@ def allocate(
         problem = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                                 angle_limit=theta)
         step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
-        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step)
+        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step,
+                       workers=workers)
         exact_time += result.solve_time_s
         if not how.exact:
             # The surrogate's optimum is feasible for the true P; loosen what it over-tightened.
@@ -508,7 +513,8 @@ def yield_bound(
 
 
 def _allocate_yield(machine: Machine, *, yield_target: float, radius: float, stations, grades, reference: str,
-                    solver: str, method: str, time_limit: float, mc_samples: int, seed: int, with_relaxation: bool,
+                    solver: str, method: str, time_limit: float, workers: int, mc_samples: int, seed: int,
+                    with_relaxation: bool,
                     max_rounds: int, grid: Any, progress, refused: Mapping[str, Any]) -> Design:
     """:func:`allocate` with ``yield_target``: one group of stations per round, joined by their product."""
     start = time.perf_counter()
@@ -528,7 +534,8 @@ def _allocate_yield(machine: Machine, *, yield_target: float, radius: float, sta
         rounds += 1
         problem = build_problem(machine, constraints, target=yield_target, radius=radius, grades=grades, groups=labels)
         step = None if progress is None else (lambda state, k=rounds: progress({**state, "pose_round": k}))
-        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step)
+        result = solve(problem, solver=solver, method=method, time_limit=time_limit, pool=pool, progress=step,
+                       workers=workers)
         exact_time += result.solve_time_s
         got = yield_bound(machine, result.grades, radius=radius, stations=chosen, grid=grid)
         if got["bound"] >= yield_target - 1e-12 or rounds >= max_rounds:

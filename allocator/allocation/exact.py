@@ -374,6 +374,7 @@ def solve(
     method: str = "auto",
     pool: object | None = None,
     progress: object | None = None,
+    workers: int = 1,
 ) -> AllocationResult:
     """Least-cost grade assignment meeting ``min_i P_i ≥ target``, proven optimal.
 
@@ -412,6 +413,11 @@ def solve(
         (highspy route only).
     progress
         Called with the search state after every master solve (highspy route only).
+    workers
+        Processes for the tangent branch and bound (``method="tangent"``, or ``"auto"``
+        where it takes it): ``k − 1`` forked helpers expand boxes beside this process
+        (:mod:`allocator.allocation.workers`); the result does not depend on timing. The
+        other searches run in this process.
 
     Returns
     -------
@@ -433,6 +439,8 @@ def solve(
 
     if method not in METHODS:
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise SolverError(f"workers = {workers!r}; allowed: a whole number of processes >= 1")
     use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:
@@ -454,7 +462,7 @@ def solve(
     if method == "tangent" or (dense and problem.n_components >= _TANGENT_FROM):
         from allocator.allocation.branching import tangent_search
 
-        return tangent_search(problem, time_limit=time_limit, progress=progress)
+        return tangent_search(problem, time_limit=time_limit, progress=progress, workers=int(workers))
     if method == "lattice" or dense:
         from allocator.allocation.lattice import lattice_search
 

@@ -66,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="exact search (default auto: the persistent HiGHS master, whose cuts carry over between pose "
                    "rounds; tangent or lattice: the branch and bound searches, each round afresh, which prove large "
                    "problems sooner where every component acts on most constraints)")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="processes for the tangent branch and bound (default 1; N - 1 forked helpers expand boxes "
+                   "beside the search, and the result does not depend on timing)")
     _add_common(p)
     p.set_defaults(func=run_allocate)
 
@@ -110,6 +113,8 @@ def run_allocate(args: argparse.Namespace) -> int:
     poses = _poses(args)
     stations = [machine.station(s).name for s in args.station] if args.station else None
     _check_inputs(machine, args, poses)
+    if args.workers < 1:
+        raise AllocatorError(f"--workers: found {args.workers}; allowed: a whole number of processes >= 1")
     if args.yield_target is not None:
         return _run_yield(args, machine, grid, theta)
     args.progress_line("exact least-cost search")
@@ -117,7 +122,7 @@ def run_allocate(args: argparse.Namespace) -> int:
         machine, target=args.target, radius=args.radius, stations=stations, poses=poses,
         robust=args.robust, reference=args.reference, solver=args.solver, method=args.method,
         time_limit=args.time_limit, mc_samples=args.samples, seed=args.seed, grid=grid, angle_limit=theta,
-        progress=args.progress_line.search("allocate"), certify=args.certify,
+        progress=args.progress_line.search("allocate"), certify=args.certify, workers=args.workers,
     )
     res.comparisons = design.compare_schemes(machine, res, args.radius, grid)
     data = res.to_dict()
@@ -183,6 +188,7 @@ def _run_yield(args: argparse.Namespace, machine, grid, theta) -> int:
         stations=[machine.station(s).name for s in args.station] if args.station else None,
         reference=args.reference, solver=args.solver, method=args.method, time_limit=args.time_limit,
         mc_samples=args.samples, seed=args.seed, grid=grid, progress=args.progress_line.search("allocate --yield-target"),
+        workers=args.workers,
     )
     y = res.machine_yield
     ps = y["per_station_optimum"]
