@@ -10,7 +10,9 @@ the same seeds in the same process, one instance after the other. Both sides rea
 hull bounds of targets from 0.01 up from the shipped table (``allocator/data/hull_bounds.csv``);
 a target below 0.01 has its table computed, and each scaling run starts without such a
 computed table (a cache that the side run first would otherwise fill for the other), so
-both sides pay the same per-instance set-up.
+both sides pay the same per-instance set-up. A third side, "parallel", is the default with
+``workers=2`` (one helper process beside the search) where it takes the tangent branch and
+bound; it uses both cores of the benchmark machine, so its load average is higher.
 
 Sections:
 
@@ -63,6 +65,10 @@ DEFAULT_OUT = _HERE / "results" / "bench_allocation_scale.json"
 TARGET, RADIUS = 0.667, 0.05
 COMPONENTS = (5, 10, 20, 30, 40)
 CONSTRAINTS = (6, 24)
+# The "parallel" side: solve's default with this many processes, in the cells where it takes
+# the tangent branch and bound (from 15 components; below, workers change nothing).
+PARALLEL_WORKERS = 2
+PARALLEL_FROM = 15
 
 
 def scaling_instance(seed: int, components: int, constraints: int):
@@ -76,14 +82,14 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def _run(problem, method: str, time_limit: float, cold: bool = False) -> dict[str, Any]:
+def _run(problem, method: str, time_limit: float, cold: bool = False, workers: int = 1) -> dict[str, Any]:
     if cold:
         from allocator.allocation import hull
 
         hull._table.cache_clear()
     t0 = time.perf_counter()
     try:
-        res = solve(problem, method=method, time_limit=time_limit)
+        res = solve(problem, method=method, time_limit=time_limit, workers=workers)
     except SolverError as exc:
         # The cvxpy route stops with an error at its time limit: no incumbent, no bound.
         return {"target": problem.target, "seconds": time.perf_counter() - t0, "optimal": False, "cost": None,
@@ -112,14 +118,19 @@ def _summary(runs: list[dict[str, Any]], time_limit: float) -> dict[str, Any]:
 
 def bench_scaling(quick: bool, time_limit: float, before_limit: float) -> dict[str, Any]:
     """The scaling table: after (``solve``'s default) and before (lattice search alone), same seeds."""
-    out: dict[str, Any] = {"after": {}, "before": {}, "after_method": "auto", "before_method": "lattice"}
+    out: dict[str, Any] = {"after": {}, "before": {}, "parallel": {}, "after_method": "auto",
+                           "before_method": "lattice", "parallel_workers": PARALLEL_WORKERS}
     for n_comp in COMPONENTS:
         for m in CONSTRAINTS:
             seeds = 3 if quick else (20 if (n_comp, m) == (20, 6) else 10)
             key = f"{n_comp}x{m}"
-            for side, method, limit in (("before", "lattice", before_limit), ("after", "auto", time_limit)):
+            sides = [("before", "lattice", before_limit, 1), ("after", "auto", time_limit, 1)]
+            if n_comp >= PARALLEL_FROM:
+                sides.append(("parallel", "auto", time_limit, PARALLEL_WORKERS))
+            for side, method, limit, workers in sides:
                 load = _load()
-                runs = [_run(scaling_instance(s, n_comp, m), method, limit, cold=True) for s in range(seeds)]
+                runs = [_run(scaling_instance(s, n_comp, m), method, limit, cold=True, workers=workers)
+                        for s in range(seeds)]
                 out[side][key] = {**_summary(runs, limit), "load_before": load}
                 row = out[side][key]
                 print(f"{side:6s} {key:6s} median {row['median_s']:6.2f} s  max {row['max_s']:6.2f} s  proven "
@@ -218,9 +229,12 @@ def readme_block(record: dict[str, Any]) -> str:
     """The README's allocation performance text, every number from ``record``."""
     paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
     after, before = record["scaling"]["after"], record["scaling"]["before"]
+    parallel = record["scaling"].get("parallel", {})
+    workers = record["scaling"].get("parallel_workers", PARALLEL_WORKERS)
     limit = next(iter(after.values()))["time_limit_s"]
     b_limit = next(iter(before.values()))["time_limit_s"]
     loads = [row["load_before"][0] for row in list(after.values()) + list(before.values())]
+    par_loads = [row["load_before"][0] for row in parallel.values()]
     assignments = f"{paper['assignments']:,d}".replace(",", " ")
     prose = (
         "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
@@ -239,23 +253,30 @@ def readme_block(record: dict[str, Any]) -> str:
         f"{pareto['seconds']:.1f} s with one cut pool ({pareto['solves']} master solves, "
         f"{'all' if pareto['all_optimal'] else 'not all'} proven optimal)."
     )
-    lines = textwrap.wrap(prose, width=90) + [
-        "",
-        f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance;",
-        f"after: `solve`'s default, before: the lattice search alone ({b_limit:g} s), same seeds:",
+    table_note = (
+        f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance; "
+        f"after: `solve`'s default, before: the lattice search alone ({b_limit:g} s), same seeds; "
+        f"{workers} processes: the default with `workers={workers}` where it takes the tangent search "
+        f"(both cores; load average {_span(par_loads) if par_loads else '–'} before those runs):"
+    )
+    lines = textwrap.wrap(prose, width=90) + [""] + textwrap.wrap(table_note, width=90) + [
         "",
         "| components | constraints | after: search | median s | max s | proven | boxes | worst gap | "
+        f"{workers} processes: median s | max s | proven | worst gap | "
         "before: median s | before: proven | before: worst gap |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in after.items():
         n_comp, m = key.split("x")
         old = before.get(key)
         old_text = (f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']} | {_gap(old['worst_gap'])}"
                     if old else "– | – | –")
+        par = parallel.get(key)
+        par_text = (f"{par['median_s']:.2f} | {par['max_s']:.2f} | {par['proven']}/{par['seeds']} | "
+                    f"{_gap(par['worst_gap'])}" if par else "– | – | – | –")
         lines.append(f"| {n_comp} | {m} | {_SEARCH_SHORT[row['solver']]} | {row['median_s']:.2f} | {row['max_s']:.2f} | "
                      f"{row['proven']}/{row['seeds']} | "
-                     f"{row['median_nodes']:g} | {_gap(row['worst_gap'])} | {old_text} |")
+                     f"{row['median_nodes']:g} | {_gap(row['worst_gap'])} | {par_text} | {old_text} |")
     return "\n".join(lines) + "\n"
 
 
