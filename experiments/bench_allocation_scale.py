@@ -237,7 +237,7 @@ def readme_block(record: dict[str, Any]) -> str:
     par_loads = [row["load_before"][0] for row in parallel.values()]
     assignments = f"{paper['assignments']:,d}".replace(",", " ")
     prose = (
-        "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one process, load "
+        "Exact allocation scaling (`python experiments/bench_allocation_scale.py`, one benchmark process, load "
         f"average {_span(loads)} during the table on 2 cores; "
         "`experiments/results/bench_allocation_scale.json`). The paper case is proven optimal in "
         f"{paper['seconds'] * 1000:.0f} ms warm by `solve`'s default ({_SEARCH[paper['solver']]}, {paper['nodes']} boxes), "
