@@ -64,9 +64,12 @@ def test_time_limited_run_with_helpers_brackets_the_optimum() -> None:
     problem = _cell(14, 20, 6)
     optimum = solve(problem, method="tangent").cost  # proven in one process (~250 boxes)
     got = solve(problem, method="tangent", workers=2, time_limit=0.3)
-    assert not got.optimal and got.status == "time_limit"
     assert got.lower_bound <= optimum * (1 + 1e-9) and optimum <= got.cost * (1 + 1e-9)
     assert got.gap == pytest.approx((got.cost - got.lower_bound) / got.cost)
+    if got.optimal:  # a machine fast enough to prove it within the limit
+        assert got.cost == pytest.approx(optimum, rel=1e-12)
+    else:
+        assert got.status == "time_limit"
 
 
 def test_a_failing_helper_is_reported_in_one_line(monkeypatch) -> None:
@@ -87,3 +90,49 @@ def test_a_failing_helper_is_reported_in_one_line(monkeypatch) -> None:
 def test_workers_must_be_a_whole_number_of_processes(workers) -> None:
     with pytest.raises(SolverError, match=r"workers = .*; allowed: a whole number of processes >= 1"):
         solve(_cell(3, 5, 2), method="tangent", workers=workers)
+
+
+def _state(pid: int) -> str | None:
+    """The process state letter from /proc (None when the process is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return None
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads process states from /proc")
+def test_helpers_end_when_the_search_process_is_killed(tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import sys\n"
+        "from allocator.allocation import workers\n"
+        "from allocator.allocation.exact import solve\n"
+        "from allocator.allocation.synthetic import random_problem\n"
+        "start = workers.BoxPool.__init__\n"
+        "def init(self, *a, **k):\n"
+        "    start(self, *a, **k)\n"
+        "    print(' '.join(str(p.pid) for p in self._procs), flush=True)\n"
+        "workers.BoxPool.__init__ = init\n"
+        "p = random_problem(7, n_parameters=(40, 60), n_components=20, n_grades=(6, 8), n_constraints=6,\n"
+        "                   monotone_costs=True, infeasible_fraction=0.0)\n"
+        "solve(p, method='tangent', workers=3, time_limit=60)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        helpers = [int(pid) for pid in proc.stdout.readline().split()]
+        assert len(helpers) == 2
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and any(_state(pid) not in (None, "Z", "X") for pid in helpers):
+            time.sleep(0.05)
+        assert all(_state(pid) in (None, "Z", "X") for pid in helpers), "a helper outlived its search"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -1,7 +1,9 @@
 """Exact least-cost allocation by LP branch and bound on tangent and hull cuts.
 
-The relaxation is one HiGHS LP over the grade one-hot vector, kept for the whole search,
-with two families of rows that every passing assignment satisfies:
+The relaxation is one HiGHS LP over the grade one-hot vector per process, kept for the
+whole search (its cut rows are stored over per-component aux columns, see
+:meth:`_CutLP._open_aux`), with two families of rows that every passing assignment
+satisfies:
 
 - tangent cuts (:mod:`allocator.allocation.tangent`): ``log P`` is concave in the
   log-variances, so its tangent planes bound it from above; a fractional one-hot vector
@@ -387,7 +389,8 @@ class _Expander:
             right_lo[j] += 1
             return [(value, lo, left_hi, _NODE_ROUNDS, False), (value, right_lo, hi, _NODE_ROUNDS, True)], found
         # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
-        # by at least its reduced cost; grades that would reach the incumbent leave the range
+        # by at least its forcing cost (its reduced cost plus that of the grade it displaces
+        # from 1, _forcing_costs); grades that would reach the incumbent leave the range
         # (from its ends, so that it stays a range). A raised lo is checked again by
         # reduce_box in the children.
         # The reduced costs belong to the LP's own optimum, not to the inherited bound.

@@ -416,8 +416,8 @@ def solve(
     workers
         Processes for the tangent branch and bound (``method="tangent"``, or ``"auto"``
         where it takes it): ``k − 1`` forked helpers expand boxes beside this process
-        (:mod:`allocator.allocation.workers`); the result does not depend on timing. The
-        other searches run in this process.
+        (:mod:`allocator.allocation.workers`); the result does not depend on timing except
+        at the time limit. The other searches run in this process.
 
     Returns
     -------

@@ -32,9 +32,15 @@ def can_fork() -> bool:
     return "fork" in multiprocessing.get_all_start_methods()
 
 
-def _serve(conn, problem: AllocationProblem, records: list[tuple[np.ndarray, float]], incumbent: np.ndarray) -> None:
+def _serve(conn, inherited: list, problem: AllocationProblem, records: list[tuple[np.ndarray, float]],
+           incumbent: np.ndarray) -> None:
     # The parent handles Ctrl-C and stops the helpers; a helper must not print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The fork copied the parent's ends of this helper's pipe and of the earlier helpers'
+    # pipes; closed here, so that recv() ends with EOFError when the parent dies (killed, or
+    # stopped without cleaning up) instead of waiting for ever.
+    for other in inherited:
+        other.close()
     from allocator.allocation.branching import _CutLP, _Expander
 
     try:
@@ -87,15 +93,21 @@ class BoxPool:
         records = list(lp.records)
         for _ in range(self.size):
             parent, child = context.Pipe()
-            proc = context.Process(target=_serve, args=(child, problem, records, incumbent), daemon=True)
+            inherited = self._conns + [parent]
+            proc = context.Process(target=_serve, args=(child, inherited, problem, records, incumbent), daemon=True)
             try:
                 proc.start()
-            except AssertionError:  # multiprocessing: a daemonic process may not have children
+            except BaseException as exc:
                 parent.close()
                 child.close()
                 self.close()
-                raise SolverError("tangent search: workers > 1 inside a daemonic process (e.g. a pool worker), "
-                                  "which may not start helpers; allowed: workers = 1 there") from None
+                if isinstance(exc, AssertionError):  # multiprocessing: a daemonic process has no children
+                    raise SolverError("tangent search: workers > 1 inside a daemonic process (e.g. a pool "
+                                      "worker), which may not start helpers; allowed: workers = 1 there") from None
+                if isinstance(exc, OSError):
+                    raise SolverError(f"tangent search: could not start helper process {len(self._procs) + 1} "
+                                      f"of {self.size}: {exc}; allowed: fewer workers, or workers = 1") from None
+                raise
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
@@ -124,6 +136,7 @@ class BoxPool:
         try:
             message = self._conns[k].recv()
         except EOFError:
+            self._procs[k].join(timeout=1.0)  # reaped, so that its exit code is known
             raise SolverError(f"tangent search: helper process {k + 1} of {self.size} ended without an "
                               f"answer (exit code {self._procs[k].exitcode}); allowed: workers = 1") from None
         if message[0] == "error":
@@ -138,20 +151,27 @@ class BoxPool:
         return list(self._stats)
 
     def close(self) -> list[Stats]:
-        """Stop the helpers and return their final :meth:`stats`."""
-        for k, conn in enumerate(self._conns):
-            try:
-                if self._busy[k]:
-                    conn.recv()  # an interrupted round: drain it
-                conn.send(None)
-                self._receive(k, "stats")
-            except (OSError, EOFError, SolverError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout=2.0)
-            if proc.is_alive():
-                proc.terminate()
+        """Stop the helpers and return their final :meth:`stats`.
+
+        A helper that does not stop when asked (or a second Ctrl-C while asking) is
+        terminated; none is left running.
+        """
+        try:
+            for k, conn in enumerate(self._conns):
+                try:
+                    if self._busy[k]:
+                        conn.recv()  # an interrupted round: drain it
+                        self._busy[k] = False
+                    conn.send(None)
+                    self._receive(k, "stats")
+                except (OSError, EOFError, SolverError):
+                    pass
+        finally:
+            for conn in self._conns:
+                conn.close()  # a helper still waiting for a round ends with EOFError
+            for proc in self._procs:
                 proc.join(timeout=2.0)
-        for conn in self._conns:
-            conn.close()
+                if proc.is_alive():
+                    proc.terminate()
+                    proc.join(timeout=2.0)
         return list(self._stats)

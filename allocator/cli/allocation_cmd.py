@@ -68,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "problems sooner where every component acts on most constraints)")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="processes for the tangent branch and bound (default 1; N - 1 forked helpers expand boxes "
-                   "beside the search, and the result does not depend on timing)")
+                   "beside the search; the result does not depend on timing except at the time limit)")
     _add_common(p)
     p.set_defaults(func=run_allocate)
 
