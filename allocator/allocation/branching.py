@@ -45,6 +45,7 @@ import numpy as np
 from allocator.allocation.lattice import OneHotLP, _minimal_failing, hull_rows, reduce_box
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
+from allocator.allocation.search import _repair
 from allocator.allocation.tangent import TangentCuts
 from allocator.errors import SolverError
 
@@ -348,8 +349,6 @@ class _Expander:
         ``best_cost`` is the incumbent's cost (lowered here by what the box finds);
         ``repair`` asks for the rounded LP optimum to be repaired into a candidate.
         """
-        from allocator.allocation.search import _repair
-
         problem, lp, passes = self.problem, self.lp, self.passes
         J, offsets, costs = problem.n_components, problem.offsets, problem.costs
         bound, lo, hi, rounds, moved = box
@@ -491,7 +490,6 @@ def tangent_search(
         ``optimal=True`` when proven; otherwise ``status="time_limit"`` with the incumbent,
         the certified ``lower_bound`` and the ``gap``.
     """
-    from allocator.allocation.search import _repair
     from allocator.allocation.workers import BoxPool, can_fork
 
     if workers > 1 and not can_fork():
