@@ -138,3 +138,25 @@ def test_probabilities_are_the_checked_ball_probabilities_bit_for_bit() -> None:
         want = np.asarray(ball_probability(cov, problem.radius)).reshape(50, -1)
         assert np.array_equal(problem.probabilities(points), want)
         assert np.array_equal(problem.probabilities(points[0]), want[0])
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+def test_meets_target_is_the_comparison_of_the_exact_values(grouped: bool, monkeypatch) -> None:
+    # With the screens built from the first call, every answer must still be that of
+    # min_probability >= target, on points on both sides of the target.
+    from allocator.allocation import problem as problem_module
+
+    monkeypatch.setattr(problem_module, "_SCREEN_AFTER", 0)
+    settled = 0
+    for seed in range(16):
+        problem = random_problem(seed, n_components=(3, 12), n_constraints=(3, 12))
+        if grouped:
+            problem = dataclasses.replace(problem, groups=tuple(i // 3 for i in range(problem.n_constraints)))
+        points = np.random.default_rng(seed).integers(0, np.array(problem.n_grades), size=(600, problem.n_components))
+        want = problem.min_probability(points) >= problem.target
+        got = problem.meets_target(points)
+        assert np.array_equal(got, want)
+        assert problem.meets_target(points[0]) == bool(want[0])
+        assert "fail" in problem._screens  # the screened path ran
+        settled += int(want.any() and (~want).any())
+    assert settled >= 8  # both answers occur in most problems

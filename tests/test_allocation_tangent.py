@@ -193,21 +193,30 @@ def test_log_values_are_exact_at_assignments_and_batch_like_single_calls() -> No
 
 
 @pytest.mark.parametrize("grouped", [False, True])
-def test_group_subsets_give_the_rows_and_values_of_the_full_evaluation(grouped: bool) -> None:
+def test_group_subsets_give_the_rows_and_values_of_the_full_evaluation(grouped: bool, monkeypatch) -> None:
     # The line search evaluates only the groups failing at the LP point; what it gets must be
-    # the full evaluation's entries for those groups, cut rows included.
-    compared = 0
+    # the full evaluation's entries for those groups, cut rows included. Its screened
+    # answers (screens built at once, every batch screened) must be those of the values.
+    from allocator.allocation import problem as problem_module
+
+    monkeypatch.setattr(problem_module, "_SCREEN_AFTER", 0)
+    monkeypatch.setattr(problem_module, "_SCREEN_ROWS", 1)
+    compared = both = 0
     for seed in range(12):
         problem = random_problem(9500 + seed, n_components=(3, 6), n_grades=(3, 6), n_constraints=(3, 6))
         if grouped:
             problem = dataclasses.replace(problem, groups=tuple(i // 2 for i in range(problem.n_constraints)))
         cuts = TangentCuts(problem)
         rng = np.random.default_rng(seed)
-        xs = rng.random((5, cuts.n_columns))
+        xs = rng.random((300, cuts.n_columns))
         subset = np.sort(rng.choice(cuts.n_groups, size=max(1, cuts.n_groups // 2), replace=False))
         full = cuts.log_values(xs)
         assert np.allclose(cuts.log_values(xs, subset), full[:, subset], rtol=0, atol=1e-12)
-        for x in xs:
+        for groups, values in ((None, full), (subset, cuts.log_values(xs, subset))):
+            want = (values - cuts.log_target).min(axis=1) >= 0
+            assert np.array_equal(cuts.meets(xs, groups), want)
+            both += int(want.any() and (~want).any())
+        for x in xs[:5]:
             everyone = cuts.cuts(x, violated_only=False)
             some = cuts.cuts(x, violated_only=False, groups=subset)
             assert len(some) == len(subset)
@@ -215,7 +224,7 @@ def test_group_subsets_give_the_rows_and_values_of_the_full_evaluation(grouped: 
                 a_full, b_full = everyone[g]
                 assert np.allclose(a, a_full, rtol=1e-12, atol=1e-12) and b == pytest.approx(b_full, abs=1e-12)
                 compared += 1
-    assert compared >= 60
+    assert compared >= 60 and both >= 6
 
 
 def test_unchecked_probability_paths_equal_the_checked_ones() -> None:
@@ -372,3 +381,4 @@ def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
                 held += bool(forced[col] > reduced[col] + 1e-9)
     assert checked >= 50
     assert held >= 5  # grades held at 1 add to the others' forcing costs
+

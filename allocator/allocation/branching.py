@@ -28,8 +28,8 @@ widest cost ranges, the one whose children's LP bounds rise most (strong branchi
 children enter with those bounds). Boxes go best bound first, so at a time limit the
 smallest open bound is a certified lower bound.
 
-Rows that stay slack are dropped from the LP after a while (they remain valid; they are
-only not needed), so that a solve keeps to a few hundred rows.
+Rows that stay slack, tangent or hull, are dropped from the LP after a while (they remain
+valid; they are only not needed), so that a solve keeps to a few hundred rows.
 """
 
 from __future__ import annotations
@@ -69,7 +69,8 @@ _NODE_ROUNDS = 2
 # tightest → LP point (5 or 15 points, or 3 grids of 5, took 2–50 % longer on 20 × 6).
 _LINE_POINTS = 9
 _LINE_GRIDS = 2
-# A tangent row slack for this many consecutive solves is dropped.
+# A row, tangent or hull, slack for this many consecutive solves is dropped. (Dropping
+# idle hull rows as well: 40 × 24, seeds 0–3 at 10 s, 22.7 against 29.7 ms a box.)
 _MAX_IDLE = 40
 _REPORT_EVERY = 0.5
 # Every this many boxes the LP optimum is rounded and repaired into a candidate incumbent.
@@ -93,7 +94,7 @@ class _CutLP(OneHotLP):
     def __init__(self, problem: AllocationProblem, incumbent: np.ndarray, tangent_rows: bool = True) -> None:
         self._open(problem)
         self._open_aux(problem)
-        # Per cut row: whether it is a tangent row (only those are dropped), solves slack.
+        # Per cut row: whether it is a tangent row (those are kept in records), solves slack.
         self.is_tangent = np.zeros(0, dtype=bool)
         self.idle = np.zeros(0, dtype=np.int64)
         # The tangent rows as added (one-hot coefficients, right-hand side), in row order:
@@ -214,7 +215,7 @@ class _CutLP(OneHotLP):
         for _ in range(_LINE_GRIDS):
             t = np.linspace(lo, hi, _LINE_POINTS + 2)[1:-1]
             pts = (1.0 - t)[:, None] * self.tight[None, :] + t[:, None] * x[None, :]
-            ok = (tc.log_values(pts, failing) - tc.log_target).min(axis=1) >= 0
+            ok = tc.meets(pts, failing)
             fail = np.flatnonzero(~ok)  # concave along the segment: the passing t are a prefix
             first = int(fail[0]) if len(fail) else len(t)
             lo, hi = (float(t[first - 1]) if first > 0 else lo), (float(t[first]) if first < len(t) else hi)
@@ -225,7 +226,7 @@ class _CutLP(OneHotLP):
     def _purge(self) -> None:
         dual = np.asarray(self.h.getSolution().row_dual)[self.fixed_rows:]
         idle = np.where(np.abs(dual) > 1e-12, 0, self.idle + 1)
-        drop = np.flatnonzero(self.is_tangent & (idle > _MAX_IDLE))
+        drop = np.flatnonzero(idle > _MAX_IDLE)
         if len(drop):
             rows = (drop + self.fixed_rows).astype(np.int32)
             self.h.deleteRows(len(rows), rows)
@@ -340,7 +341,7 @@ class _Expander:
 
     def passes(self, points: np.ndarray) -> np.ndarray:
         self.evaluations += len(points)
-        return np.atleast_1d(self.problem.min_probability(points)) >= self.problem.target
+        return self.problem.meets_target(points)
 
     def expand(self, box: Box, best_cost: float, repair: bool, deadline: float
                ) -> tuple[list[Box], list[np.ndarray]]:

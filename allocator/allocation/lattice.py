@@ -224,14 +224,13 @@ def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarr
     round settles every component up to the first that must stay above ``lo`` and a
     second batch finds that one's grade: two calls per component left above ``lo``.
     """
-    t = problem.target
     g = point.copy()
     rest = [int(j) for j in order if g[j] > lo[j]]
     while rest:
         cand = np.repeat(g[None, :], len(rest), axis=0)
         for k, j in enumerate(rest):
             cand[k:, j] = lo[j]
-        fails = np.atleast_1d(problem.min_probability(cand)) < t
+        fails = ~problem.meets_target(cand)
         passing = np.flatnonzero(~fails)
         settled = len(rest) if not len(passing) else int(passing[0])
         for j in rest[:settled]:
@@ -244,7 +243,7 @@ def _minimal_failing(problem: AllocationProblem, point: np.ndarray, lo: np.ndarr
         if cur - lo[j] > 1:
             cand = np.repeat(g[None, :], cur - lo[j] - 1, axis=0)
             cand[:, j] = np.arange(lo[j] + 1, cur)
-            fails = np.atleast_1d(problem.min_probability(cand)) < t
+            fails = ~problem.meets_target(cand)
             k = cur
             while k > lo[j] + 1 and fails[k - 2 - lo[j]]:
                 k -= 1
@@ -307,7 +306,7 @@ def lattice_search(
     def passes(points: np.ndarray) -> np.ndarray:
         nonlocal evaluations
         evaluations += len(points)
-        return np.atleast_1d(problem.min_probability(points)) >= target
+        return problem.meets_target(points)
 
     def tighten(lo: np.ndarray, hi: np.ndarray) -> tuple[float, np.ndarray] | None:
         """Propagate a box to its fixpoint; ``(bound, mins)`` or None when it holds nothing better."""

@@ -29,8 +29,16 @@ import numpy as np
 
 from allocator.errors import ModelError
 from allocator.prob.gchisq import unchecked_ball_probability
+from allocator.prob.screen import BallScreen
 
 __all__ = ["AllocationProblem"]
+
+# Rows decided exactly before pass / fail screens are built (about 0.1 s of contour sums,
+# several times the ~15 ms the screens cost, so that small searches never pay for them).
+_SCREEN_AFTER = 50_000
+# Smaller batches go straight to the contour sum: the screen's own array operations cost
+# about as much as the rows they would save.
+_SCREEN_ROWS = 128
 
 _WHERE = "<AllocationProblem>"
 
@@ -125,6 +133,8 @@ class AllocationProblem:
     _offsets: np.ndarray = field(init=False, repr=False)
     _blocks_by_grade: np.ndarray = field(init=False, repr=False)
     _group_index: np.ndarray | None = field(init=False, repr=False)
+    # Screens for meets_target (built lazily) and the rows decided before they were built.
+    _screens: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -212,6 +222,7 @@ class AllocationProblem:
         set_(self, "_offsets", np.concatenate([[0], np.cumsum([len(g) for g in grades])]).astype(np.int64))
         # (N, m, 3, 3): every flat grade's blocks at every constraint, for batched gathers.
         set_(self, "_blocks_by_grade", np.ascontiguousarray(np.moveaxis(np.concatenate(blocks, axis=1), 1, 0)))
+        set_(self, "_screens", {"rows": 0})
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -348,6 +359,84 @@ class AllocationProblem:
         """The smallest group value (the smallest probability without groups), per assignment."""
         p = self.combine(self.probabilities(indices))
         return float(p.min()) if p.ndim == 1 else p.min(axis=1)
+
+    def meets_target(self, indices: np.ndarray) -> np.ndarray | bool:
+        """Whether the smallest group value reaches the target, per assignment.
+
+        The same answer as ``min_probability(indices) >= target``. Where a certificate
+        settles a probability (:class:`allocator.prob.screen.BallScreen`), the contour
+        integral is skipped. An assignment with one constraint certainly below the target
+        fails without the others being evaluated.
+        """
+        idx = np.asarray(indices, dtype=np.int64)
+        ok = self.covariances_meet(self.covariances(np.atleast_2d(idx)))
+        return bool(ok[0]) if idx.ndim == 1 else ok
+
+    def covariances_meet(self, cov: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Whether each point's groups all reach the target, from its covariances.
+
+        Parameters
+        ----------
+        cov
+            ``(b, r, 3, 3)`` covariances of ``b`` points at the constraints ``rows``.
+        rows
+            Constraint indices, whole groups only; default all ``m``.
+
+        Returns
+        -------
+        numpy.ndarray
+            Boolean ``(b,)``.
+        """
+        b, r = cov.shape[:2]
+        flat = np.ascontiguousarray(cov, dtype=float).reshape(-1, 3, 3)
+        label = None if self._group_index is None else (
+            self._group_index if rows is None else self._group_index[np.asarray(rows)])
+        screens = self._screens
+        if "fail" not in screens:
+            screens["rows"] += len(flat)
+            if screens["rows"] >= _SCREEN_AFTER:
+                self._build_screens()
+        if "fail" not in screens or len(flat) < _SCREEN_ROWS:
+            prob = unchecked_ball_probability(flat, self.radius).reshape(b, r)
+            return self._group_values(prob, label).min(axis=1) >= self.target
+        # A member below the target fails its group (the other factors are ≤ 1); a group
+        # whose members all pass target^(1/size) passes.
+        single_pass, sure_fail = (v.reshape(b, r) for v in screens["fail"].decide(flat))
+        point_fails = sure_fail.any(axis=1)
+        size = screens["size"] if rows is None else screens["size"][np.asarray(rows)]
+        sure_pass = single_pass & (size == 1)[None, :]
+        for level_size, screen in screens["pass"].items():
+            at = np.flatnonzero(size == level_size)
+            if len(at):
+                sure_pass[:, at] = screen.decide(cov[:, at].reshape(-1, 3, 3))[0].reshape(b, -1)
+        if label is not None:
+            groups = np.unique(label)
+            whole = np.ones((b, r), dtype=bool)
+            for g in groups:
+                members = label == g
+                whole[:, members] = sure_pass[:, members].all(axis=1)[:, None]
+            sure_pass = whole
+        need = ~sure_pass & ~point_fails[:, None]
+        prob = np.ones((b, r))
+        if need.any():
+            prob[need] = unchecked_ball_probability(flat[need.ravel()], self.radius)
+        return ~point_fails & (self._group_values(prob, label).min(axis=1) >= self.target)
+
+    def _group_values(self, prob: np.ndarray, label: np.ndarray | None) -> np.ndarray:
+        """Group products ``(b, groups)`` of probabilities ``(b, r)`` whose rows carry ``label``."""
+        if label is None:
+            return prob
+        return np.stack([prob[:, label == g].prod(axis=1) for g in np.unique(label)], axis=1)
+
+    def _build_screens(self) -> None:
+        sizes = np.ones(self.n_constraints, dtype=np.int64)
+        if self._group_index is not None:
+            sizes = np.bincount(self._group_index)[self._group_index]
+        self._screens["fail"] = BallScreen(self.radius, self.target)
+        self._screens["size"] = sizes
+        # Members of a group of k pass it together when each reaches target^(1/k).
+        self._screens["pass"] = {int(k): BallScreen(self.radius, self.target ** (1.0 / k))
+                                 for k in np.unique(sizes) if k > 1}
 
     def variance_vector(self, indices: Sequence[int]) -> np.ndarray:
         """``(n,)`` variance of every error parameter under an assignment."""

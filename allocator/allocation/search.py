@@ -321,7 +321,6 @@ def minimal_failing_points(problem: AllocationProblem, point: np.ndarray,
 
     Returns the points ``(O, J)`` and their group values ``(O, groups)``.
     """
-    target = problem.target
     order = np.asarray(orders)
     n_orders = order.shape[0]
     g = np.repeat(point[None, :], n_orders, axis=0)
@@ -335,7 +334,7 @@ def minimal_failing_points(problem: AllocationProblem, point: np.ndarray,
         grades = np.concatenate([np.arange(c) for c in cur])
         cand = g[rows].copy()
         cand[np.arange(len(rows)), comp[rows]] = grades
-        fails = problem.min_probability(cand) < target
+        fails = ~problem.meets_target(cand)
         start = 0
         for o in range(n_orders):
             k = int(cur[o])
@@ -373,7 +372,7 @@ def _repair(problem: AllocationProblem, point: np.ndarray) -> np.ndarray:
         cand = np.repeat(g[None, :], len(movable), axis=0)
         cand[np.arange(len(movable)), movable] += 1
         saving = np.array([costs[j][g[j]] - costs[j][g[j] + 1] for j in movable])
-        ok = (problem.min_probability(cand) >= t) & (saving > 0)
+        ok = problem.meets_target(cand) & (saving > 0)
         if not ok.any():
             break
         g = cand[int(np.argmax(np.where(ok, saving, -np.inf)))]

@@ -173,6 +173,17 @@ class TangentCuts:
         out = self._combine(prob, rows, groups)
         return out[0] if np.asarray(x).ndim == 1 else out
 
+    def meets(self, x: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+        """Whether the points of a batch ``(b, N)`` reach the target in ``groups`` (default all).
+
+        The same answer as ``log_values(x, groups).min(axis=1) >= log p``, screened as in
+        :meth:`AllocationProblem.meets_target`.
+        """
+        rows = self._rows(groups)
+        cov = self._covariances(self.point_variances(np.atleast_2d(x)), rows)
+        self.evaluations += cov.shape[0]
+        return self.problem.covariances_meet(cov, rows)
+
     def _gradient(self, vpair: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         self.evaluations += 1
         return unchecked_ball_probability_gradient(self._covariances(vpair, rows)[0], self.problem.radius)
