@@ -73,8 +73,14 @@ _LINE_GRIDS = 2
 # idle hull rows as well: 40 × 24, seeds 0–3 at 10 s, 22.7 against 29.7 ms a box.)
 _MAX_IDLE = 40
 _REPORT_EVERY = 0.5
-# Every this many boxes the LP optimum is rounded and repaired into a candidate incumbent.
+# The LP optimum is rounded and repaired into a candidate incumbent every _REPAIR_EVERY
+# boxes; each repair that finds nothing cheaper doubles the interval, up to _REPAIR_MAX,
+# and one that does resets it. (The incumbent is mostly found early, and a repair of 40
+# components × 24 constraints costs as much as a box. 40 × 24, seeds 2–7 at 10 s: 14.5
+# against 16.5 ms a box for a fixed 8, with the same gaps to ±0.5 %; 20 × 6, seeds 0–11:
+# 39.2 s against 41.2 s.)
 _REPAIR_EVERY = 8
+_REPAIR_MAX = 32
 # Candidates of the strong branching. (20 × 6, seeds 0–9, 10 s: 2 proved 8 of 10 in 43 s
 # in all, against 7 of 10 in 46 s for the widest spread alone; 4 and 8 cost more in LP
 # solves than they saved in boxes; pseudo-costs from the probes chose worse splits.)
@@ -518,6 +524,7 @@ def tangent_search(
     heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
     deadline = start + time_limit
     nodes = 0
+    next_repair, interval, repairing = 1, _REPAIR_EVERY, False
     status = "optimal"
     last_report = start
     pool: BoxPool | None = None
@@ -543,7 +550,11 @@ def tangent_search(
                     heap.clear()  # best bound first: every other box is closed too
                     break
                 nodes += 1
-                batch.append(((bound, lo, hi, rounds, moved), nodes % _REPAIR_EVERY == 1))
+                repair = nodes >= next_repair
+                if repair:
+                    next_repair = nodes + interval
+                    repairing = True
+                batch.append(((bound, lo, hi, rounds, moved), repair))
             if not batch:
                 break
             if pool is not None:
@@ -551,11 +562,15 @@ def tangent_search(
             results = [expander.expand(batch[0][0], best_cost, batch[0][1], deadline)]
             if pool is not None:
                 results += pool.collect()
+            before = best_cost
             for _, found in results:
                 for point in found:
                     cost = float(problem.cost(point))
                     if cost < best_cost:
                         best, best_cost = point.copy(), cost
+            if repairing:
+                interval = _REPAIR_EVERY if best_cost < before else min(2 * interval, _REPAIR_MAX)
+                repairing = False
             for children, _ in results:
                 for child in children:
                     if not close(child[0]):
