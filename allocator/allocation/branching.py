@@ -70,8 +70,12 @@ _NODE_ROUNDS = 2
 _LINE_POINTS = 9
 _LINE_GRIDS = 2
 # A row, tangent or hull, slack for this many consecutive solves is dropped. (Dropping
-# idle hull rows as well: 40 × 24, seeds 0–3 at 10 s, 22.7 against 29.7 ms a box.)
-_MAX_IDLE = 40
+# idle hull rows as well: 40 × 24, seeds 0–3 at 10 s, 22.7 against 29.7 ms a box. Rows
+# kept longer cost time per solve but bound the deep boxes better: 20 × 6, seeds 0–19 at
+# 10 s in one process, 50.1 s in all for 120 against 53.8 s for 40 (median 1.30 against
+# 1.19 s), and with two processes all 20 proven against 19; 40 × 24, seeds 2–5, worst gap
+# 7.6 % for 160, 8.0 % for 80, 8.4 % for 40 and 8.2 % for 320.)
+_MAX_IDLE = 120
 _REPORT_EVERY = 0.5
 # The LP optimum is rounded and repaired into a candidate incumbent every _REPAIR_EVERY
 # boxes; each repair that finds nothing cheaper doubles the interval, up to _REPAIR_MAX,
