@@ -157,6 +157,6 @@ def test_meets_target_is_the_comparison_of_the_exact_values(grouped: bool, monke
         got = problem.meets_target(points)
         assert np.array_equal(got, want)
         assert problem.meets_target(points[0]) == bool(want[0])
-        assert "fail" in problem._screens  # the screened path ran
+        assert "table" in problem._screens  # the screened path ran
         settled += int(want.any() and (~want).any())
     assert settled >= 8  # both answers occur in most problems

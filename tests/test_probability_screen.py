@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from allocator.errors import AllocatorError
 from allocator.prob import ball_probability
 from allocator.prob.screen import BallScreen, eigenvalues_3x3
 
@@ -28,6 +29,36 @@ def test_closed_form_eigenvalues_match_lapack_also_when_repeated_or_zero() -> No
     assert np.all(np.abs(got - want) <= 1e-7 * scale)
     # Largest first, to rounding (an isotropic matrix has three equal ones).
     assert np.all(got[:, 0] >= got[:, 1] - 1e-14 * scale[:, 0]) and np.all(got[:, 1] >= got[:, 2] - 1e-14 * scale[:, 0])
+
+
+def test_closed_form_eigenvalues_hold_at_any_scale_and_for_tiny_off_diagonals() -> None:
+    near = np.eye(3)[None].repeat(2, axis=0)
+    near[0, 0, 1] = near[0, 1, 0] = 1e-120  # p³ of the unscaled matrix would underflow
+    near[1, 1, 2] = near[1, 2, 1] = 1e-60
+    assert np.allclose(eigenvalues_3x3(near), 1.0, rtol=1e-12, atol=0)
+    base = _spd(np.random.default_rng(2), 300, 6.0)
+    for scale in (1e-300, 1e-150, 1e-105, 1e105, 1e150, 1e300):
+        got = eigenvalues_3x3(base * scale)
+        want = np.linalg.eigvalsh(base * scale)[:, ::-1]
+        assert np.all(np.abs(got - want) <= 1e-7 * want[:, :1])
+
+
+def test_the_table_is_in_units_of_the_radius_and_bad_rows_are_left_undecided() -> None:
+    unit, tiny = BallScreen(1.0, 0.8), BallScreen(1e-80, 0.8)
+    assert np.allclose(unit.pass_at, tiny.pass_at, rtol=1e-12) and np.allclose(unit.fail_at, tiny.fail_at, rtol=1e-12)
+    cov = _spd(np.random.default_rng(3), 2000, 6.0) * np.exp(np.random.default_rng(4).uniform(-6, 3, (2000, 1, 1)))
+    passes, fails = tiny.decide(cov * 1e-160)
+    assert np.array_equal((passes, fails), unit.decide(cov))
+    bad = np.stack([np.full((3, 3), np.nan), np.diag([np.inf, 1.0, 1.0]), np.zeros((3, 3))])
+    passes, fails = unit.decide(bad)
+    assert passes.tolist() == [False, False, True] and not fails.any()  # zero covariance: P = 1
+
+
+@pytest.mark.parametrize("radius, level", [(0.0, 0.5), (-1.0, 0.5), (float("nan"), 0.5), (1.0, 0.0), (1.0, 1.0),
+                                           (1.0, float("nan"))])
+def test_a_screen_refuses_bad_input_in_one_line(radius: float, level: float) -> None:
+    with pytest.raises(AllocatorError, match="BallScreen: .* allowed: "):
+        BallScreen(radius, level)
 
 
 @pytest.mark.parametrize("level", [1e-6, 0.3, 0.667, 0.95, 0.999999])

@@ -133,7 +133,7 @@ class AllocationProblem:
     _offsets: np.ndarray = field(init=False, repr=False)
     _blocks_by_grade: np.ndarray = field(init=False, repr=False)
     _group_index: np.ndarray | None = field(init=False, repr=False)
-    # Screens for meets_target (built lazily) and the rows decided before they were built.
+    # Screens for meets_target ("table", built lazily) and the rows counted towards them.
     _screens: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -391,21 +391,22 @@ class AllocationProblem:
         flat = np.ascontiguousarray(cov, dtype=float).reshape(-1, 3, 3)
         label = None if self._group_index is None else (
             self._group_index if rows is None else self._group_index[np.asarray(rows)])
-        screens = self._screens
-        if "fail" not in screens:
-            screens["rows"] += len(flat)
-            if screens["rows"] >= _SCREEN_AFTER:
-                self._build_screens()
-        if "fail" not in screens or len(flat) < _SCREEN_ROWS:
+        table = self._screens.get("table")
+        if table is None and len(flat) >= _SCREEN_ROWS:
+            # Only batches the screens would serve count towards building them.
+            self._screens["rows"] += len(flat)
+            if self._screens["rows"] >= _SCREEN_AFTER:
+                table = self._screens["table"] = self._build_screens()
+        if table is None or len(flat) < _SCREEN_ROWS:
             prob = unchecked_ball_probability(flat, self.radius).reshape(b, r)
             return self._group_values(prob, label).min(axis=1) >= self.target
         # A member below the target fails its group (the other factors are ≤ 1); a group
         # whose members all pass target^(1/size) passes.
-        single_pass, sure_fail = (v.reshape(b, r) for v in screens["fail"].decide(flat))
+        single_pass, sure_fail = (v.reshape(b, r) for v in table["fail"].decide(flat))
         point_fails = sure_fail.any(axis=1)
-        size = screens["size"] if rows is None else screens["size"][np.asarray(rows)]
+        size = table["size"] if rows is None else table["size"][np.asarray(rows)]
         sure_pass = single_pass & (size == 1)[None, :]
-        for level_size, screen in screens["pass"].items():
+        for level_size, screen in table["pass"].items():
             at = np.flatnonzero(size == level_size)
             if len(at):
                 sure_pass[:, at] = screen.decide(cov[:, at].reshape(-1, 3, 3))[0].reshape(b, -1)
@@ -428,15 +429,16 @@ class AllocationProblem:
             return prob
         return np.stack([prob[:, label == g].prod(axis=1) for g in np.unique(label)], axis=1)
 
-    def _build_screens(self) -> None:
+    def _build_screens(self) -> dict:
+        """The screens, built whole before they are published (one assignment), so that a
+        thread sharing the problem sees either none or all of them."""
         sizes = np.ones(self.n_constraints, dtype=np.int64)
         if self._group_index is not None:
             sizes = np.bincount(self._group_index)[self._group_index]
-        self._screens["fail"] = BallScreen(self.radius, self.target)
-        self._screens["size"] = sizes
         # Members of a group of k pass it together when each reaches target^(1/k).
-        self._screens["pass"] = {int(k): BallScreen(self.radius, self.target ** (1.0 / k))
-                                 for k in np.unique(sizes) if k > 1}
+        return {"fail": BallScreen(self.radius, self.target), "size": sizes,
+                "pass": {int(k): BallScreen(self.radius, self.target ** (1.0 / k))
+                         for k in np.unique(sizes) if k > 1}}
 
     def variance_vector(self, indices: Sequence[int]) -> np.ndarray:
         """``(n,)`` variance of every error parameter under an assignment."""

@@ -176,8 +176,8 @@ class TangentCuts:
     def meets(self, x: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
         """Whether the points of a batch ``(b, N)`` reach the target in ``groups`` (default all).
 
-        The same answer as ``log_values(x, groups).min(axis=1) >= log p``, screened as in
-        :meth:`AllocationProblem.meets_target`.
+        The same answer as comparing the group values at those points with the target,
+        screened as in :meth:`AllocationProblem.meets_target`.
         """
         rows = self._rows(groups)
         cov = self._covariances(self.point_variances(np.atleast_2d(x)), rows)

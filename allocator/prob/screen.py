@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from allocator.errors import AllocatorError
 from allocator.prob.gchisq import _cdf_checked
 
 __all__ = ["BallScreen", "eigenvalues_3x3"]
@@ -46,21 +47,32 @@ def eigenvalues_3x3(cov: np.ndarray) -> np.ndarray:
     operations instead of a LAPACK call per matrix. The error is at most about ``√ε ‖A‖``,
     near a double eigenvalue; this is fine for screening, not for the probability itself.
     """
-    a = np.asarray(cov, dtype=float)
+    with np.errstate(invalid="ignore", over="ignore"):  # rows with inf or nan give nan
+        return _eigenvalues_3x3(np.asarray(cov, dtype=float))
+
+
+def _eigenvalues_3x3(a: np.ndarray) -> np.ndarray:
+    # Each matrix is scaled by its largest entry first, so that no product below overflows
+    # or underflows whatever the units (a zero matrix keeps scale 1).
+    scale = np.abs(a).reshape(len(a), -1).max(axis=1, initial=0.0)
+    scale = np.where(scale > 0, scale, 1.0)
+    a = a / scale[:, None, None]
     a00, a11, a22 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2]
     a01, a02, a12 = a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
     off = a01 * a01 + a02 * a02 + a12 * a12
     d0, d1, d2 = a00 - q, a11 - q, a22 - q
     p = np.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off) / 6.0)
-    safe = np.where(p > 0, p, 1.0)
-    # det((A − qI) / p) / 2, clipped against rounding.
-    det = d0 * (d1 * d2 - a12 * a12) - a01 * (a01 * d2 - a12 * a02) + a02 * (a01 * a12 - d1 * a02)
-    r = np.clip(det / (2.0 * safe ** 3), -1.0, 1.0)
+    # det(B) / 2 with B = (A − qI) / p, clipped against rounding (p = 0: three equal ones).
+    inv = 1.0 / np.where(p > 0, p, 1.0)
+    b0, b1, b2, b01, b02, b12 = d0 * inv, d1 * inv, d2 * inv, a01 * inv, a02 * inv, a12 * inv
+    det = b0 * (b1 * b2 - b12 * b12) - b01 * (b01 * b2 - b12 * b02) + b02 * (b01 * b12 - b1 * b02)
+    r = np.clip(det / 2.0, -1.0, 1.0)
     phi = np.arccos(r) / 3.0
     top = q + 2.0 * p * np.cos(phi)
     low = q + 2.0 * p * np.cos(phi + 2.0 * math.pi / 3.0)
     mid = 3.0 * q - top - low
+    top, mid, low = top * scale, mid * scale, low * scale
     return np.stack([top, mid, low], axis=1)
 
 
@@ -76,6 +88,18 @@ class BallScreen:
     cells
         Grid cells per ratio axis (the table has ``(cells + 1)²`` corners).
 
+    Attributes
+    ----------
+    pass_at, fail_at : numpy.ndarray
+        ``(cells + 1, cells + 1)`` thresholds of ``λ₁ / radius²`` at the grid corners
+        ``(ρ₂, ρ₃)``: at most ``pass_at`` passes, at least ``fail_at`` fails (0 and inf
+        where a corner decides nothing).
+
+    Raises
+    ------
+    AllocatorError
+        On a radius that is not finite and > 0, a level outside (0, 1), or cells < 1.
+
     Notes
     -----
     Building the table costs about 35 batched CDF calls over ``(cells + 1)²`` rows
@@ -84,7 +108,14 @@ class BallScreen:
 
     def __init__(self, radius: float, level: float, cells: int = 10) -> None:
         self.radius, self.level, self.cells = float(radius), float(level), int(cells)
-        x = self.radius ** 2
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise AllocatorError(f"BallScreen: radius = {radius!r}; allowed: a finite radius > 0")
+        if not 0.0 < self.level < 1.0:
+            raise AllocatorError(f"BallScreen: level = {level!r}; allowed: a probability in (0, 1)")
+        if self.cells < 1:
+            raise AllocatorError(f"BallScreen: cells = {cells!r}; allowed: an integer >= 1")
+        # P depends on λ / r² only: the table is in units of r², whatever the radius.
+        x = 1.0
         grid = np.linspace(0.0, 1.0, self.cells + 1)
         r2, r3 = np.meshgrid(grid, grid, indexing="ij")
         shape = np.stack([np.ones(r2.size), r2.ravel(), r3.ravel()], axis=1)  # λ / λ₁ per corner
@@ -135,14 +166,18 @@ class BallScreen:
             Boolean ``(m,)`` each; a row in neither needs the exact probability.
         """
         lam = eigenvalues_3x3(cov)
-        top = lam[:, 0]
+        # Rows with non-finite eigenvalues are left to the exact path; a zero covariance
+        # has P = 1, above every level.
+        finite = np.isfinite(lam).all(axis=1)
+        top = np.where(finite, lam[:, 0], 0.0)
         live = top > 0
         safe = np.where(live, top, 1.0)
-        ratio = np.clip(lam[:, 1:] / safe[:, None], 0.0, 1.0)
+        ratio = np.clip(np.where(finite[:, None], lam[:, 1:], 0.0) / safe[:, None], 0.0, 1.0)
         n = self.cells
         upper = np.minimum(np.floor((ratio + _RATIO_MARGIN) * n).astype(np.int64) + 1, n)
         lower = np.maximum(np.floor((ratio - _RATIO_MARGIN) * n).astype(np.int64), 0)
-        scaled = top * (1.0 + _LAMBDA_MARGIN)
-        passes = ~live | (scaled <= self.pass_at[upper[:, 0], upper[:, 1]])
-        fails = live & (top * (1.0 - _LAMBDA_MARGIN) >= self.fail_at[lower[:, 0], lower[:, 1]])
+        with np.errstate(over="ignore", under="ignore"):
+            unit = top / self.radius / self.radius
+        passes = finite & (~live | (unit * (1.0 + _LAMBDA_MARGIN) <= self.pass_at[upper[:, 0], upper[:, 1]]))
+        fails = finite & live & (unit * (1.0 - _LAMBDA_MARGIN) >= self.fail_at[lower[:, 0], lower[:, 1]])
         return passes, fails & ~passes
