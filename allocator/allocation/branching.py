@@ -79,10 +79,10 @@ _MAX_IDLE = 120
 _REPORT_EVERY = 0.5
 # The LP optimum is rounded and repaired into a candidate incumbent every _REPAIR_EVERY
 # boxes; each round with a repair in which the incumbent does not improve doubles the
-# interval, up to _REPAIR_MAX, and one in which it does resets it. (The incumbent is mostly found early, and a repair of 40
-# components × 24 constraints costs as much as a box. 40 × 24, seeds 2–7 at 10 s: 14.5
-# against 16.5 ms a box for a fixed 8, with the same gaps to ±0.5 %; 20 × 6, seeds 0–11:
-# 39.2 s against 41.2 s.)
+# interval, up to _REPAIR_MAX, and one in which it does resets it. (The incumbent is
+# mostly found early, and a repair of 40 components × 24 constraints costs as much as a
+# box. 40 × 24, seeds 2–7 at 10 s: 14.5 against 16.5 ms a box for a fixed 8, with the
+# same gaps to ±0.5 %; 20 × 6, seeds 0–11: 39.2 s against 41.2 s.)
 _REPAIR_EVERY = 8
 _REPAIR_MAX = 32
 # Candidates of the strong branching. (20 × 6, seeds 0–9, 10 s: 2 proved 8 of 10 in 43 s
