@@ -29,7 +29,7 @@ import numpy as np
 
 from allocator.errors import ModelError
 from allocator.prob.gchisq import unchecked_ball_probability
-from allocator.prob.screen import BallScreen
+from allocator.prob.screen import BallScreen, eigenvalues_3x3
 
 __all__ = ["AllocationProblem"]
 
@@ -402,14 +402,17 @@ class AllocationProblem:
             return self._group_values(prob, label).min(axis=1) >= self.target
         # A member below the target fails its group (the other factors are ≤ 1); a group
         # whose members all pass target^(1/size) passes.
-        single_pass, sure_fail = (v.reshape(b, r) for v in table["fail"].decide(flat))
+        # One eigendecomposition serves the fail level and every pass level.
+        lam = eigenvalues_3x3(flat)
+        single_pass, sure_fail = (v.reshape(b, r) for v in table["fail"].decide_eigenvalues(lam))
         point_fails = sure_fail.any(axis=1)
         size = table["size"] if rows is None else table["size"][np.asarray(rows)]
         sure_pass = single_pass & (size == 1)[None, :]
         for level_size, screen in table["pass"].items():
             at = np.flatnonzero(size == level_size)
             if len(at):
-                sure_pass[:, at] = screen.decide(cov[:, at].reshape(-1, 3, 3))[0].reshape(b, -1)
+                part = lam.reshape(b, r, 3)[:, at].reshape(-1, 3)
+                sure_pass[:, at] = screen.decide_eigenvalues(part)[0].reshape(b, -1)
         if label is not None:
             groups = np.unique(label)
             whole = np.ones((b, r), dtype=bool)

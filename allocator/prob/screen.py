@@ -165,7 +165,11 @@ class BallScreen:
         passes, fails : numpy.ndarray
             Boolean ``(m,)`` each; a row in neither needs the exact probability.
         """
-        lam = eigenvalues_3x3(cov)
+        return self.decide_eigenvalues(eigenvalues_3x3(cov))
+
+    def decide_eigenvalues(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`decide` from the rows' eigenvalues ``(m, 3)``, largest first
+        (:func:`eigenvalues_3x3`), for callers that screen them against several levels."""
         # Rows with non-finite eigenvalues are left to the exact path; a zero covariance
         # has P = 1, above every level.
         finite = np.isfinite(lam).all(axis=1)
