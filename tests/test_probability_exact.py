@@ -283,6 +283,25 @@ def test_degenerate_covariance_and_arguments():
     assert abs(ball_probability(cov, 1.0) - ball_probability(np.diag([1.0, 0.5, 0.0]), 1.0)) < 1e-15
 
 
+
+def test_huge_scales_are_scale_free_and_silent():
+    """P depends on Σ / r² only; at radii where ``_U_MAX · r²`` overflows (r ≳ 1e29) the
+    range check must still hold, and quietly."""
+    from allocator.prob import ball_probability_gradient
+
+    cov = np.diag([1.0, 0.4, 0.1])
+    reference = ball_probability(cov, 1.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for scale in (1e40, 1e80, 1e150):
+            assert abs(ball_probability(cov * scale**2, 1.3 * scale) - reference) < 1e-12
+            batch = ball_probability(np.stack([cov * scale**2] * 2), 1.3 * scale)  # the batched path
+            np.testing.assert_allclose(batch, reference, rtol=0, atol=1e-12)
+            value, _ = ball_probability_gradient((cov * scale**2)[None], 1.3 * scale)
+            assert abs(float(value[0]) - reference) < 1e-12
+        # a covariance far beyond the radius is 0 in the batched path, not a warning
+        assert ball_probability(np.stack([np.eye(3) * 1e300, cov]), 1e-10).tolist()[0] == 0.0
+
 @pytest.mark.parametrize(
     ("call", "pattern"),
     [

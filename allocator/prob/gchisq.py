@@ -106,6 +106,13 @@ def _talbot_nodes(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
     return parts  # type: ignore[return-value]
 
 
+def _beyond_range(w_max: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Whether ``u = 2 w_max / x`` exceeds _U_MAX (x ≥ 0). An overflow of ``_U_MAX x``
+    to inf (x beyond ~1e58, radii beyond ~1e29) gives the right answer, without a warning."""
+    with np.errstate(over="ignore"):
+        return 2.0 * w_max > _U_MAX * x
+
+
 def _contour_sum(u: np.ndarray) -> np.ndarray:
     """Unclipped contour sum for rows of u = 2 w / x, shape (m, k), finite, ≥ 0, ≤ _U_MAX."""
     zr, zi, cr, ci = _talbot_nodes(_node_count(u.shape[1]))
@@ -145,7 +152,7 @@ def _cdf_checked(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     degenerate = w_max == 0.0
     # Q = 0 almost surely: P(Q ≤ x) = 1 for x ≥ 0.
     out = np.where(degenerate & (x >= 0.0), 1.0, 0.0)
-    live = ~degenerate & (x > 0.0) & ~(2.0 * w_max > _U_MAX * x)
+    live = ~degenerate & (x > 0.0) & ~_beyond_range(w_max, x)
     if live.all():
         u = (2.0 / x)[:, None] * w
         return np.clip(_contour_sum(u), 0.0, 1.0)
@@ -273,7 +280,7 @@ def _gradient_of(s: np.ndarray, r: float, func: str) -> tuple[np.ndarray, np.nda
     lam, vec = np.linalg.eigh(s)
     lam = np.maximum(lam, 0.0)
     x = r * r
-    if np.any(2.0 * lam.max(axis=1, initial=0.0) > _U_MAX * x):
+    if np.any(_beyond_range(lam.max(axis=1, initial=0.0), x)):
         raise AllocatorError(f"{func}: an eigenvalue exceeds {_U_MAX:g} x radius^2 / 2; allowed: smaller covariances")
     value, grad_u = _contour_sum_gradient((2.0 / x) * lam)
     d_lam = (2.0 / x) * grad_u
