@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from allocator.allocation import hull, search
+from allocator.allocation import branching, hull, search
 from allocator.allocation.bruteforce import all_optima, brute_force
 from allocator.allocation.exact import CutPool, solve
 from allocator.allocation.problem import AllocationProblem
@@ -41,18 +41,32 @@ def _sized(seed: int) -> AllocationProblem:
                           monotone_costs=bool(seed % 4 == 1), infeasible_fraction=0.2)
 
 
+def _solve(problem: AllocationProblem, method: str, **kw):
+    """``solve``; ``"tangent-lp"`` is the tangent search with the enumeration of small boxes off."""
+    if method != "tangent-lp":
+        return solve(problem, method=method, **kw)
+    kept = branching._ENUMERATE
+    branching._ENUMERATE = 0
+    try:
+        return solve(problem, method="tangent", **kw)
+    finally:
+        branching._ENUMERATE = kept
+
+
 def _solve_or_none(problem: AllocationProblem, **kw):
     try:
-        return solve(problem, **kw)
+        return _solve(problem, **kw)
     except InfeasibleError:
         return None
 
 
 # "solutions" also cuts the failing points HiGHS passes on its way to each optimum;
 # "lattice" is the branch and bound on the grade lattice, "tangent" the LP branch and bound
-# on tangent and hull cuts (no master, no cut pool).
+# on tangent and hull cuts (no master, no cut pool). "tangent" settles boxes of few points
+# by enumeration, the whole of most instances here; "tangent-lp" has that off, so that its
+# LP, cuts and branching meet every instance.
 POOL_METHODS = ("highspy", "solutions")
-METHODS = POOL_METHODS + ("lattice", "tangent")
+METHODS = POOL_METHODS + ("lattice", "tangent", "tangent-lp")
 
 
 def test_proven_optima_equal_brute_force_on_200_instances() -> None:
@@ -79,7 +93,12 @@ def test_proven_optima_equal_brute_force_on_200_instances() -> None:
             if optima is not None:
                 assert result.grades in optima, f"{method} seed {seed}"
             # The search did more than check its first point: cuts, or boxes branched.
-            n_cut[method] += result.nodes > 0 if method in ("lattice", "tangent") else result.cuts["no_good"] > 0
+            if method in ("lattice", "tangent"):
+                n_cut[method] += result.nodes > 0
+            elif method == "tangent-lp":
+                n_cut[method] += result.nodes > 1
+            else:
+                n_cut[method] += result.cuts["no_good"] > 0
     assert largest >= 10**6
     assert n_infeasible >= 15
     assert min(n_cut.values()) >= 40, n_cut
@@ -115,7 +134,7 @@ def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     for seed, limit in itertools.product(oracles, (0.02, 0.001)):
         problem = _hard(seed)
         oracle = oracles[seed]
-        res = solve(problem, method=method, time_limit=limit)
+        res = _solve(problem, method=method, time_limit=limit)
         # The incumbent is always a passing assignment; the bound is below the optimum.
         assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
         assert res.lower_bound <= oracle.cost + 1e-9 <= res.cost + 2e-9, f"seed {seed}"
@@ -129,7 +148,7 @@ def test_time_limited_runs_bracket_the_optimum(method: str) -> None:
     assert stopped >= 1, "the limit must actually stop some searches"
 
 
-@pytest.mark.parametrize("method", ("highspy", "lattice", "tangent"))
+@pytest.mark.parametrize("method", ("highspy", "lattice", "tangent", "tangent-lp"))
 def test_new_search_and_cvxpy_route_agree(method: str) -> None:
     both = 0
     for seed in range(40):

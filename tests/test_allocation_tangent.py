@@ -382,3 +382,50 @@ def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
     assert checked >= 50
     assert held >= 5  # grades held at 1 add to the others' forcing costs
 
+
+
+def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> None:
+    """``_cheapest_passing`` against a plain loop over every point of random boxes."""
+    from allocator.allocation import branching
+
+    found = empty = 0
+    for seed in range(12):
+        problem = random_problem(9800 + seed, n_parameters=(6, 12), n_components=(3, 5), n_grades=(3, 6),
+                                 n_constraints=(1, 3), monotone_costs=bool(seed % 2), infeasible_fraction=0.0)
+        expander = branching._Expander(problem, branching._CutLP(problem, problem.tightest()))
+        rng = np.random.default_rng(seed)
+        top = np.array(problem.n_grades) - 1
+        for _ in range(8):
+            a, b = rng.integers(0, top + 1), rng.integers(0, top + 1)
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+            points = np.array(list(itertools.product(*[range(x, y + 1) for x, y in zip(lo, hi)])))
+            cost = problem.cost(points)
+            passing = problem.min_probability(points) >= problem.target
+            below = float(np.quantile(cost, rng.uniform(0.2, 1.0))) + 1e-9
+            want = cost[passing & (cost < below)]
+            got = expander._cheapest_passing(lo, hi, below)
+            if not len(want):
+                assert got is None, f"seed {seed}"
+                empty += 1
+                continue
+            assert got is not None and np.all((lo <= got) & (got <= hi))
+            assert problem.min_probability(got) >= problem.target
+            assert float(problem.cost(got)) == pytest.approx(float(want.min()), abs=1e-12), f"seed {seed}"
+            found += 1
+    assert found >= 20 and empty >= 10
+
+
+@pytest.mark.parametrize("enumerate_up_to", [0, 40, 10**9])
+def test_tangent_search_with_any_enumeration_threshold_equals_brute_force(enumerate_up_to: int, monkeypatch) -> None:
+    from allocator.allocation import branching
+
+    monkeypatch.setattr(branching, "_ENUMERATE", enumerate_up_to)
+    compared = 0
+    for seed in range(12):
+        problem = random_problem(9900 + seed, n_parameters=(8, 14), n_components=(5, 7), n_grades=(3, 5),
+                                 n_constraints=(1, 4), monotone_costs=True, infeasible_fraction=0.0)
+        want = brute_force(problem)
+        got = solve(problem, method="tangent")
+        assert got.optimal and got.cost == pytest.approx(want.cost, rel=1e-12), f"seed {seed}"
+        compared += 1
+    assert compared == 12

@@ -27,7 +27,11 @@ def _cell(seed: int, components: int, constraints: int):
                           n_grades=(6, 8), n_constraints=constraints, monotone_costs=True, infeasible_fraction=0.0)
 
 
-def test_proven_results_with_helpers_equal_brute_force() -> None:
+@pytest.mark.parametrize("enumerate_up_to", [0, 60])
+def test_proven_results_with_helpers_equal_brute_force(enumerate_up_to: int, monkeypatch) -> None:
+    # These instances fit the enumeration of small boxes whole: it is held off (0) or
+    # lowered to boxes of a few dozen points, so that the helpers take boxes of both kinds.
+    monkeypatch.setattr(branching, "_ENUMERATE", enumerate_up_to)
     branched = compared = infeasible = 0
     for seed in range(40):
         problem = random_problem(9700 + seed, n_parameters=(8, 14), n_components=(5, 7), n_grades=(3, 5),

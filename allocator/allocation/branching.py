@@ -19,8 +19,9 @@ touches the feasible set and so cuts deeper than the tangent at the LP point.
 
 A node is a box ``lo ≤ g ≤ hi`` (grade indices). It is first reduced with the exact
 probability, as in :mod:`allocator.allocation.lattice` (the box is empty when ``lo``
-fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``), then
-its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
+fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``). A box
+left with few points is settled by checking those cheaper than the incumbent in order of
+cost; otherwise its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
 the box's optimum; one that fails (by less than its tangent row can separate) has its
 up-cone split off as in the lattice search. Otherwise the search branches at the mean of
 a fractional component's LP grades: of the two components whose LP weights straddle the
@@ -92,6 +93,11 @@ _STRONG = 2
 # Cut rows over per-component aux columns instead of the one-hot columns (see
 # _CutLP._open_aux; 20 × 6, seeds 0–19 at 10 s, same boxes: 8.3 against 10.9 ms a box).
 _SPARSE = True
+# A reduced box of at most this many points is settled by enumerating them (_cheapest_passing)
+# instead of by its LP. (20 × 6, seeds 0–19 at 10 s, best of two interleaved runs: 44.2 s in
+# all for 3 000 and 42.6 s for 30 000 against 50.1 s without, with 10 % and 19 % fewer
+# boxes; an enumerated box checks ~30–250 points.)
+_ENUMERATE = 10_000
 
 
 class _CutLP(OneHotLP):
@@ -353,6 +359,26 @@ class _Expander:
         self.evaluations += len(points)
         return self.problem.meets_target(points)
 
+    def _cheapest_passing(self, lo: np.ndarray, hi: np.ndarray, below: float) -> np.ndarray | None:
+        """The cheapest passing point of the box among those that cost less than ``below``.
+
+        Every such point is listed and checked in order of cost, in batches that grow from
+        one point (the box's cheapest) by factors of 8: the first that passes is the
+        answer, and ``None`` means that no point of the box beats ``below``.
+        """
+        points = np.indices(tuple(int(k) for k in hi - lo + 1)).reshape(len(lo), -1).T + lo[None, :]
+        cost = self.problem.cost(points)
+        keep = np.flatnonzero(cost < below)
+        points = points[keep[np.argsort(cost[keep], kind="stable")]]
+        start, size = 0, 1
+        while start < len(points):
+            batch = points[start:start + size]
+            ok = self.passes(batch)
+            if ok.any():
+                return batch[int(np.argmax(ok))].copy()
+            start, size = start + size, 8 * size
+        return None
+
     def expand(self, box: Box, best_cost: float, repair: bool, deadline: float
                ) -> tuple[list[Box], list[np.ndarray]]:
         """The children of ``box`` and the assignments that passed in it.
@@ -376,6 +402,11 @@ class _Expander:
             best_cost = min(best_cost, float(problem.cost(point)))
 
         if moved and not reduce_box(lo, hi, passes):
+            return children, found
+        if float(np.prod((hi - lo + 1).astype(float))) <= _ENUMERATE:
+            point = self._cheapest_passing(lo, hi, best_cost - _CLOSE * max(1.0, abs(best_cost)))
+            if point is not None:
+                consider(point)
             return children, found
         inside = (self.grade_range[None, :] >= lo[:, None]) & (self.grade_range[None, :] <= hi[:, None])
         x_cheap = np.argmin(np.where(inside, self.plain, np.inf), axis=1).astype(np.int64)
