@@ -21,13 +21,13 @@ A node is a box ``lo ≤ g ≤ hi`` (grade indices). It is first reduced with th
 probability, as in :mod:`allocator.allocation.lattice` (the box is empty when ``lo``
 fails; ``hi_j`` falls to the loosest grade that passes with the others at ``lo``). A box
 left with few points is settled by checking those cheaper than the incumbent in order of
-cost; otherwise its cheapest point is tried, then its LP is solved. An integral LP optimum that passes is
-the box's optimum; one that fails (by less than its tangent row can separate) has its
-up-cone split off as in the lattice search. Otherwise the search branches at the mean of
-a fractional component's LP grades: of the two components whose LP weights straddle the
-widest cost ranges, the one whose children's LP bounds rise most (strong branching; the
-children enter with those bounds). Boxes go best bound first, so at a time limit the
-smallest open bound is a certified lower bound.
+cost; otherwise its cheapest point is tried, then its LP is solved. An integral LP optimum
+that passes is the box's optimum; one that fails (by less than its tangent row can
+separate) has its up-cone split off as in the lattice search. Otherwise the search
+branches at the mean of a fractional component's LP grades: of the two components whose
+LP weights straddle the widest cost ranges, the one whose children's LP bounds rise most
+(strong branching; the children enter with those bounds). Boxes go best bound first, so
+at a time limit the smallest open bound is a certified lower bound.
 
 Rows that stay slack, tangent or hull, are dropped from the LP after a while (they remain
 valid; they are only not needed), so that a solve keeps to a few hundred rows.
@@ -96,7 +96,8 @@ _SPARSE = True
 # A reduced box of at most this many points is settled by enumerating them (_cheapest_passing)
 # instead of by its LP. (20 × 6, seeds 0–19 at 10 s, best of two interleaved runs: 44.2 s in
 # all for 3 000 and 42.6 s for 30 000 against 50.1 s without, with 10 % and 19 % fewer
-# boxes; an enumerated box checks ~30–250 points.)
+# boxes; an enumerated box checks ~30–250 points. 100 000 took longer on the hardest seed,
+# 7: 19.7 against 15.8 s for 10 000.)
 _ENUMERATE = 10_000
 
 
