@@ -429,3 +429,22 @@ def test_tangent_search_with_any_enumeration_threshold_equals_brute_force(enumer
         assert got.optimal and got.cost == pytest.approx(want.cost, rel=1e-12), f"seed {seed}"
         compared += 1
     assert compared == 12
+
+
+def test_enumeration_of_a_box_over_more_components_than_an_array_has_dimensions() -> None:
+    """A box of 70 components, 4 of them with a choice: the points come from those 4 alone."""
+    from allocator.allocation import branching
+
+    problem = random_problem(9990, n_parameters=(70, 80), n_components=70, n_grades=(3, 4), n_constraints=2,
+                             monotone_costs=True, infeasible_fraction=0.0)
+    expander = branching._Expander(problem, branching._CutLP(problem, problem.tightest()))
+    lo = problem.tightest()
+    hi = lo.copy()
+    wide = np.array([3, 17, 40, 66])
+    hi[wide] = np.array(problem.n_grades)[wide] - 1
+    points = np.array(list(itertools.product(*[range(a, b + 1) for a, b in zip(lo, hi)])))
+    passing = problem.min_probability(points) >= problem.target
+    cost = problem.cost(points)
+    got = expander._cheapest_passing(lo, hi, np.inf)
+    assert passing.any() and got is not None
+    assert float(problem.cost(got)) == pytest.approx(float(cost[passing].min()), abs=1e-12)

@@ -367,7 +367,13 @@ class _Expander:
         one point (the box's cheapest) by factors of 8: the first that passes is the
         answer, and ``None`` means that no point of the box beats ``below``.
         """
-        points = np.indices(tuple(int(k) for k in hi - lo + 1)).reshape(len(lo), -1).T + lo[None, :]
+        # The grid over the components whose range is wider than one grade only (at most
+        # log2 of the box's size; an array cannot have a dimension per component).
+        wide = np.flatnonzero(hi > lo)
+        shape = tuple(int(k) for k in hi[wide] - lo[wide] + 1)
+        grid = np.indices(shape).reshape(len(wide), -1).T if len(wide) else np.zeros((1, 0), dtype=np.int64)
+        points = np.repeat(lo[None, :], len(grid), axis=0)
+        points[:, wide] += grid
         cost = self.problem.cost(points)
         keep = np.flatnonzero(cost < below)
         points = points[keep[np.argsort(cost[keep], kind="stable")]]
