@@ -403,7 +403,8 @@ def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> Non
             passing = problem.min_probability(points) >= problem.target
             below = float(np.quantile(cost, rng.uniform(0.2, 1.0))) + 1e-9
             want = cost[passing & (cost < below)]
-            got = expander._cheapest_passing(lo, hi, below)
+            got, finished = expander._cheapest_passing(lo, hi, below)
+            assert finished
             if not len(want):
                 assert got is None, f"seed {seed}"
                 empty += 1
@@ -445,6 +446,22 @@ def test_enumeration_of_a_box_over_more_components_than_an_array_has_dimensions(
     points = np.array(list(itertools.product(*[range(a, b + 1) for a, b in zip(lo, hi)])))
     passing = problem.min_probability(points) >= problem.target
     cost = problem.cost(points)
-    got = expander._cheapest_passing(lo, hi, np.inf)
+    got, _ = expander._cheapest_passing(lo, hi, np.inf)
     assert passing.any() and got is not None
     assert float(problem.cost(got)) == pytest.approx(float(cost[passing].min()), abs=1e-12)
+
+
+def test_an_enumeration_stopped_at_the_deadline_leaves_its_box_open() -> None:
+    from allocator.allocation import branching
+
+    problem = random_problem(9991, n_parameters=(10, 12), n_components=5, n_grades=(4, 5), n_constraints=2,
+                             monotone_costs=True, infeasible_fraction=0.0)
+    expander = branching._Expander(problem, branching._CutLP(problem, problem.tightest()))
+    lo, hi = problem.tightest(), np.array(problem.n_grades) - 1
+    assert not problem.meets_target(hi)  # the box's cheapest point fails, so there is more to check
+    assert expander._cheapest_passing(lo, hi, np.inf, deadline=0.0) == (None, False)
+    point, finished = expander._cheapest_passing(lo, hi, np.inf)
+    assert finished and point is not None
+    children, found = expander.expand((1.5, lo, hi, 2, False), np.inf, False, deadline=0.0)
+    assert not found and len(children) == 1 and children[0][0] == 1.5
+    assert np.array_equal(children[0][1], lo) and np.array_equal(children[0][2], hi)

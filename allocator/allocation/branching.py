@@ -99,6 +99,9 @@ _SPARSE = True
 # boxes; an enumerated box checks ~30–250 points. 100 000 took longer on the hardest seed,
 # 7: 19.7 against 15.8 s for 10 000.)
 _ENUMERATE = 10_000
+# Points per exact check of an enumeration: the covariances of a batch take
+# batch × components × constraints × 72 bytes (35 MB at 256 × 80 × 24).
+_BATCH = 256
 
 
 class _CutLP(OneHotLP):
@@ -360,12 +363,14 @@ class _Expander:
         self.evaluations += len(points)
         return self.problem.meets_target(points)
 
-    def _cheapest_passing(self, lo: np.ndarray, hi: np.ndarray, below: float) -> np.ndarray | None:
+    def _cheapest_passing(self, lo: np.ndarray, hi: np.ndarray, below: float, deadline: float = math.inf
+                          ) -> tuple[np.ndarray | None, bool]:
         """The cheapest passing point of the box among those that cost less than ``below``.
 
-        Every such point is listed and checked in order of cost, in batches that grow from
-        one point (the box's cheapest) by factors of 8: the first that passes is the
-        answer, and ``None`` means that no point of the box beats ``below``.
+        Every such point is listed and checked in order of cost, in batches of 1 (the box's
+        cheapest), 8, 64, then _BATCH: the first that passes is the answer. Returns the
+        point (``None`` when no point of the box beats ``below``) and whether the check
+        finished; it stops unfinished, with ``None``, at ``deadline``.
         """
         # The grid over the components whose range is wider than one grade only (at most
         # log2 of the box's size; an array cannot have a dimension per component).
@@ -379,12 +384,14 @@ class _Expander:
         points = points[keep[np.argsort(cost[keep], kind="stable")]]
         start, size = 0, 1
         while start < len(points):
+            if start and time.perf_counter() >= deadline:
+                return None, False
             batch = points[start:start + size]
             ok = self.passes(batch)
             if ok.any():
-                return batch[int(np.argmax(ok))].copy()
-            start, size = start + size, 8 * size
-        return None
+                return batch[int(np.argmax(ok))].copy(), True
+            start, size = start + size, min(8 * size, _BATCH)
+        return None, True
 
     def expand(self, box: Box, best_cost: float, repair: bool, deadline: float
                ) -> tuple[list[Box], list[np.ndarray]]:
@@ -411,9 +418,12 @@ class _Expander:
         if moved and not reduce_box(lo, hi, passes):
             return children, found
         if float(np.prod((hi - lo + 1).astype(float))) <= _ENUMERATE:
-            point = self._cheapest_passing(lo, hi, best_cost - _CLOSE * max(1.0, abs(best_cost)))
+            below = best_cost - _CLOSE * max(1.0, abs(best_cost)) if math.isfinite(best_cost) else math.inf
+            point, finished = self._cheapest_passing(lo, hi, below, deadline)
             if point is not None:
                 consider(point)
+            elif not finished:
+                children.append((bound, lo, hi, rounds, False))  # stays open at the time limit
             return children, found
         inside = (self.grade_range[None, :] >= lo[:, None]) & (self.grade_range[None, :] <= hi[:, None])
         x_cheap = np.argmin(np.where(inside, self.plain, np.inf), axis=1).astype(np.int64)
