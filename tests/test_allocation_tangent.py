@@ -383,7 +383,6 @@ def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
     assert held >= 5  # grades held at 1 add to the others' forcing costs
 
 
-
 def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> None:
     """``_cheapest_passing`` against a plain loop over every point of random boxes."""
     from allocator.allocation import branching

@@ -283,7 +283,6 @@ def test_degenerate_covariance_and_arguments():
     assert abs(ball_probability(cov, 1.0) - ball_probability(np.diag([1.0, 0.5, 0.0]), 1.0)) < 1e-15
 
 
-
 def test_huge_scales_are_scale_free_and_silent():
     """P depends on Σ / r² only; at radii where ``_U_MAX · r²`` overflows (r ≳ 1e29) the
     range check must still hold, and quietly."""
@@ -301,6 +300,7 @@ def test_huge_scales_are_scale_free_and_silent():
             assert abs(float(value[0]) - reference) < 1e-12
         # a covariance far beyond the radius is 0 in the batched path, not a warning
         assert ball_probability(np.stack([np.eye(3) * 1e300, cov]), 1e-10).tolist()[0] == 0.0
+
 
 @pytest.mark.parametrize(
     ("call", "pattern"),

@@ -338,6 +338,11 @@ def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray
     return np.array([float(s @ np.abs(c - s @ c)) for s, c in zip(segs, costs)])
 
 
+def _bar(incumbent: float) -> float:
+    """The cost a bound must reach to close a box against ``incumbent`` (within _CLOSE)."""
+    return incumbent - _CLOSE * max(1.0, abs(incumbent)) if math.isfinite(incumbent) else incumbent
+
+
 Box = tuple[float, np.ndarray, np.ndarray, int, bool]
 """An open box: bound, ``lo``, ``hi``, separation rounds, and whether ``lo`` moved since
 its last reduction (the reduction depends on ``lo`` only, so a child that keeps it skips it)."""
@@ -408,7 +413,7 @@ class _Expander:
         found: list[np.ndarray] = []
 
         def close(value: float) -> bool:
-            return value >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+            return value >= _bar(best_cost)
 
         def consider(point: np.ndarray) -> None:
             nonlocal best_cost
@@ -418,8 +423,7 @@ class _Expander:
         if moved and not reduce_box(lo, hi, passes):
             return children, found
         if float(np.prod((hi - lo + 1).astype(float))) <= _ENUMERATE:
-            below = best_cost - _CLOSE * max(1.0, abs(best_cost)) if math.isfinite(best_cost) else math.inf
-            point, finished = self._cheapest_passing(lo, hi, below, deadline)
+            point, finished = self._cheapest_passing(lo, hi, _bar(best_cost), deadline)
             if point is not None:
                 consider(point)
             elif not finished:
@@ -567,7 +571,7 @@ def tangent_search(
     expander = _Expander(problem, lp)
 
     def close(bound: float) -> bool:
-        return bound >= best_cost - _CLOSE * max(1.0, abs(best_cost))
+        return bound >= _bar(best_cost)
 
     heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
     tie = itertools.count()

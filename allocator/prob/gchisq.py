@@ -107,8 +107,12 @@ def _talbot_nodes(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 
 def _beyond_range(w_max: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Whether ``u = 2 w_max / x`` exceeds _U_MAX (x ≥ 0). An overflow of ``_U_MAX x``
-    to inf (x beyond ~1e58, radii beyond ~1e29) gives the right answer, without a warning."""
+    """Whether ``u = 2 w_max / x`` exceeds _U_MAX (x ≥ 0), compared as ``2 w_max > _U_MAX x``.
+
+    ``_U_MAX x`` overflows to inf for x beyond ~1e58 (radii beyond ~1e29), where no finite
+    weight exceeds it; that is the intended answer, so the overflow is not warned about.
+    (With ``2 w_max`` overflowing as well, weights near 1.8e308, inf > inf is False and the
+    row goes to the contour sum, whose value at such u is still right, ~1e-126.)"""
     with np.errstate(over="ignore"):
         return 2.0 * w_max > _U_MAX * x
 
