@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 
@@ -47,15 +48,18 @@ def test_pareto_front_equals_enumeration() -> None:
         json.dumps([pt.to_dict() for pt in front])
 
 
-def test_best_probability_within_budget_equals_enumeration() -> None:
+@pytest.mark.parametrize("unit", [1.0, 1e-12])
+def test_best_probability_within_budget_equals_enumeration(unit: float) -> None:
+    # The answer must not depend on the unit of the costs, however small.
     for seed in range(3):
-        problem = random_problem(50 + seed, n_components=3, n_grades=4, monotone_costs=True)
+        base = random_problem(50 + seed, n_components=3, n_grades=4, monotone_costs=True)
+        problem = dataclasses.replace(base, costs=tuple(c * unit for c in base.costs))
         cost, pmin = _enumerate(problem)
         for q in (0.15, 0.6, 0.95):
             budget = float(np.quantile(cost, q))
             best = best_probability_within_budget(problem, budget)
             assert best.certified
-            assert best.result.cost <= budget + 1e-12
+            assert best.result.cost <= budget * (1 + 1e-12)
             assert best.probability == pytest.approx(pmin[cost <= budget].max(), abs=1e-12)
             assert json.loads(json.dumps(best.to_dict()))["budget"] == budget
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from allocator.allocation import branching, hull, search
+from allocator.allocation import branching, hull, lattice, search
 from allocator.allocation.bruteforce import all_optima, brute_force
 from allocator.allocation.exact import CutPool, solve
 from allocator.allocation.problem import AllocationProblem
@@ -118,6 +119,57 @@ def test_grouped_instances_equal_brute_force(method: str) -> None:
             assert got.cost == pytest.approx(ref.cost, abs=1e-9)
             assert grouped.min_probability(grouped.indices_of(got.grades)) >= grouped.target
     assert checked >= 15
+
+
+def _costs_times(problem: AllocationProblem, factor: float) -> AllocationProblem:
+    return dataclasses.replace(problem, costs=tuple(c * factor for c in problem.costs))
+
+
+@pytest.mark.parametrize("method", METHODS + ("auto", "cvxpy"))
+def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
+    # Scaling every cost by one positive factor keeps the optimum. Costs far below 1
+    # (a total of 1e-9) once met absolute tolerances made for costs near 1: the masters
+    # claimed optima up to 3.3 times the least cost.
+    checked = 0
+    for seed in range(40):
+        problem = _sized(seed)
+        if problem.n_assignments > 50_000:
+            continue
+        optima = all_optima(problem)
+        if not optima:
+            continue
+        least = float(problem.cost(problem.indices_of(optima[0])))
+        for factor in (1e-14, 1e-10, 1e-6, 1e6):
+            scaled = _costs_times(problem, factor)
+            assert brute_force(scaled).grades in optima, f"brute force, seed {seed} × {factor:g}"
+            res = _solve(scaled, method=method)
+            assert res.optimal and res.gap == 0.0, f"seed {seed} × {factor:g}"
+            assert res.grades in optima, f"seed {seed} × {factor:g}"
+            assert res.cost == pytest.approx(least * factor, rel=1e-9)
+            assert res.lower_bound == pytest.approx(res.cost, rel=1e-9)
+            checked += 1
+    assert checked >= 80
+
+
+@pytest.mark.parametrize("method", ("tangent", "lattice", "highspy"))
+def test_tiny_costs_time_limited_bracket_and_progress_in_the_problems_unit(
+        method: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every box reports, so that short searches report too.
+    monkeypatch.setattr(branching, "_REPORT_EVERY", 0.0)
+    monkeypatch.setattr(lattice, "_REPORT_EVERY", 0.0)
+    seen: list[dict] = []
+    for seed in (2, 3):
+        problem = _costs_times(_hard(seed), 1e-10)
+        oracle = brute_force(problem)
+        res = _solve(problem, method=method, time_limit=0.001, progress=seen.append)
+        assert problem.min_probability(problem.indices_of(res.grades)) >= problem.target
+        assert res.cost == pytest.approx(float(problem.cost(problem.indices_of(res.grades))), rel=1e-12)
+        assert res.lower_bound <= oracle.cost * (1 + 1e-9) <= res.cost * (1 + 2e-9), f"seed {seed}"
+        full = _solve(problem, method=method, progress=seen.append)
+        assert full.optimal and full.cost == pytest.approx(oracle.cost, rel=1e-9)
+    # Bounds reported along the way are in the problem's unit: costs near 1e-9, not near 1.
+    bounds = [s[k] for s in seen for k in ("lower_bound", "upper_bound") if math.isfinite(s.get(k, math.nan))]
+    assert bounds and max(abs(b) for b in bounds) < 1e-6
 
 
 def _hard(seed: int) -> AllocationProblem:

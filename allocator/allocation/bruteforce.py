@@ -42,18 +42,19 @@ def _evaluate(problem: AllocationProblem, idx: np.ndarray) -> tuple[np.ndarray, 
     return cost, p
 
 
-def _tie_tolerance(cost: float) -> float:
-    # Costs that differ only by summation rounding are the same cost.
-    return 1e-12 * max(1.0, abs(cost))
+def _tie_tolerance(problem: AllocationProblem) -> float:
+    # Costs that differ only by summation rounding are the same cost. The rounding follows
+    # the summands' size, not 1, so that costs far below 1 keep their order.
+    return 1e-12 * problem.cost_scale
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     """Every feasible assignment whose cost equals the least feasible cost.
 
-    Costs within ``1e-12·max(1, |cost|)`` of the least count as equal. Empty when no
+    Costs within ``1e-12·Σ_j max_g |c_jg|`` of the least count as equal. Empty when no
     assignment meets the target.
     """
-    best = np.inf
+    best, tie = np.inf, _tie_tolerance(problem)
     found: list[tuple[float, np.ndarray]] = []
     for idx in enumerate_assignments(problem):
         cost, p = _evaluate(problem, idx)
@@ -61,15 +62,15 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
         if not ok.any():
             continue
         best = min(best, float(cost[ok].min()))
-        near = ok & (cost <= best + _tie_tolerance(best))
+        near = ok & (cost <= best + tie)
         found.extend(zip(cost[near].tolist(), idx[near]))
-    return [problem.grades_of(row) for c, row in found if c <= best + _tie_tolerance(best)]
+    return [problem.grades_of(row) for c, row in found if c <= best + tie]
 
 
 def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """The least-cost assignment meeting the target, by trying every assignment.
 
-    Ties (costs equal to ``1e-12·max(1, |cost|)``) are broken explicitly: the highest
+    Ties (costs equal to ``1e-12·Σ_j max_g |c_jg|``) are broken explicitly: the highest
     smallest-probability wins, then the lexicographically first grade indices. Other
     optima may exist; ``all_optima`` lists them.
 
@@ -81,6 +82,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """
     start = time.perf_counter()
     best_cost, best_p, best_idx, best_probs = np.inf, -np.inf, None, None
+    tie = _tie_tolerance(problem)
     for idx in enumerate_assignments(problem):
         cost, p = _evaluate(problem, idx)
         pmin = problem.combine(p).min(axis=1)
@@ -88,12 +90,11 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
         if not ok.any():
             continue
         c_min = float(cost[ok].min())
-        tied = np.flatnonzero(ok & (cost <= c_min + _tie_tolerance(c_min)))
+        tied = np.flatnonzero(ok & (cost <= c_min + tie))
         # np.argmax keeps the first (lexicographically smallest) of equal probabilities.
         r = int(tied[np.argmax(pmin[tied])])
         c = float(cost[r])
-        tol = _tie_tolerance(min(c, best_cost))
-        if c < best_cost - tol or (abs(c - best_cost) <= tol and pmin[r] > best_p):
+        if c < best_cost - tie or (abs(c - best_cost) <= tie and pmin[r] > best_p):
             best_cost, best_p, best_idx, best_probs = c, float(pmin[r]), idx[r].copy(), p[r]
     if best_idx is None:
         return None

@@ -23,10 +23,12 @@ least-cost feasible assignment.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 from types import ModuleType
+from typing import Callable
 
 from allocator import _lazy_module
 
@@ -365,6 +367,36 @@ _TANGENT_FROM = 15
 _ENUMERATE_BELOW = 10_000
 
 
+def _cost_exponent(problem: AllocationProblem) -> int:
+    """The power of two that lifts the costs' total to [1, 2) when it is below 1, else 0.
+
+    The masters compare costs with tolerances that are absolute near zero (HiGHS's dual
+    feasibility, 1e-7; the closing margin's floor, 1e-9): with costs summing to 1e-9 the
+    masters claimed optima up to 3.3 times the least cost. Scaling by a power of two is
+    exact, so the result carries the problem's own costs.
+    """
+    total = problem.cost_scale
+    if not 0.0 < total < 1.0:
+        return 0
+    return -math.frexp(total)[1] + 1
+
+
+def _scaled_costs(problem: AllocationProblem, exponent: int) -> AllocationProblem:
+    return dataclasses.replace(problem, costs=tuple(np.ldexp(c, exponent) for c in problem.costs))
+
+
+def _unscaled(result: AllocationResult, exponent: int) -> AllocationResult:
+    return dataclasses.replace(result, cost=math.ldexp(result.cost, -exponent),
+                               lower_bound=math.ldexp(result.lower_bound, -exponent))
+
+
+def _unscaled_progress(progress: Callable[[dict], None] | None, exponent: int) -> Callable[[dict], None] | None:
+    if progress is None:
+        return None
+    keys = ("lower_bound", "upper_bound")
+    return lambda state: progress({**state, **{k: math.ldexp(state[k], -exponent) for k in keys if k in state}})
+
+
 def solve(
     problem: AllocationProblem,
     *,
@@ -419,6 +451,10 @@ def solve(
         (:mod:`allocator.allocation.workers`); the result does not depend on timing except
         at the time limit. The other searches run in this process.
 
+    Costs whose total is below 1 are solved scaled by a power of two, which is exact, so
+    that the solvers' tolerances stay small beside them; the result is in the problem's
+    own units.
+
     Returns
     -------
     AllocationResult
@@ -441,6 +477,12 @@ def solve(
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise SolverError(f"workers = {workers!r}; allowed: a whole number of processes >= 1")
+    exponent = _cost_exponent(problem)
+    if exponent:
+        found = solve(_scaled_costs(problem, exponent), solver=solver, time_limit=time_limit,
+                      strengthen=strengthen, method=method, pool=pool,
+                      progress=_unscaled_progress(progress, exponent), workers=workers)
+        return _unscaled(found, exponent)
     use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if not use_highspy:

@@ -215,7 +215,7 @@ def best_probability_within_budget(
     if not (isinstance(budget, (int, float, np.floating)) and math.isfinite(budget)):
         raise AllocatorError(f"budget {budget!r}; allowed: a finite cost")
     budget = float(budget)
-    fits_tol = 1e-12 * max(1.0, abs(budget))
+    fits_tol = 1e-12 * max(problem.cost_scale, abs(budget))
     persistent = str(solver).upper() == "HIGHS" and search.available()
     pool: object = search.SearchPool() if persistent else CutPool()
     solves = 0

@@ -271,6 +271,11 @@ class AllocationProblem:
         return np.concatenate(self.costs)
 
     @property
+    def cost_scale(self) -> float:
+        """``Σ_j max_g |c_jg|``: the largest magnitude a total cost can reach."""
+        return float(sum(np.max(np.abs(c)) for c in self.costs))
+
+    @property
     def flat_blocks(self) -> np.ndarray:
         """``(m, N, 3, 3)`` blocks in the flat one-hot order, ``N = Σ_j G_j``."""
         return np.concatenate(self._blocks, axis=1)
