@@ -6,6 +6,9 @@ import dataclasses
 import itertools
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -392,6 +395,25 @@ def test_cli_allocate_json_reports_bound_gap_and_search(capsys: pytest.CaptureFi
     assert data["lower_bound"] == pytest.approx(data["cost"])
     assert data["gap"] == 0.0
     assert set(data["search"]) == {"master_solves", "nodes", "cuts"}
+
+
+@pytest.mark.parametrize("method", ("tangent", "highspy", "lattice"))
+def test_a_fresh_process_prints_nothing_and_needs_no_cvxpy(method: str) -> None:
+    # The first Highs object of a process prints a banner on file descriptor 1, which only
+    # a separate process shows; the highspy searches must not pay for importing cvxpy.
+    script = (
+        "import json, sys\n"
+        "from allocator.allocation.exact import solve\n"
+        "from allocator.allocation.synthetic import random_problem\n"
+        "p = random_problem(3, n_components=6, n_grades=(4, 6), n_constraints=3, monotone_costs=True,\n"
+        "                   infeasible_fraction=0.0)\n"
+        f"r = solve(p, method={method!r})\n"
+        "print(json.dumps({'optimal': r.optimal, 'cvxpy': 'cvxpy' in sys.modules}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == {"optimal": True, "cvxpy": False}
 
 
 def test_unknown_method_is_one_clear_error() -> None:

@@ -81,9 +81,9 @@ def _new_highs():
 
     # HiGHS prints its banner on fd 1 when the first Highs object of a process is made;
     # the adapter routine sends that one to the null device (stdout stays JSON).
-    from allocator.allocation.solvers.highs import _installed
+    from allocator.allocation.solvers.highs import banner_swallowed
 
-    _installed()
+    banner_swallowed()
     # One thread: on these small masters HiGHS's worker threads cost more than they give
     # (the paper case solves in half the time). HiGHS refuses a thread count that differs
     # from its process-wide scheduler's (model status Not Set), which an earlier solve, e.g.

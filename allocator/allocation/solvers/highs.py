@@ -51,18 +51,25 @@ OPTIONS: dict[str, object] = {
 @functools.lru_cache(maxsize=1)
 def _installed() -> bool:
     # Probing cvxpy's solver list imports every solver package: do it once.
+    if not banner_swallowed():
+        return False
+    return NAME in cp.installed_solvers()
+
+
+@functools.lru_cache(maxsize=1)
+def banner_swallowed() -> bool:
+    """Make the process's first Highs object with its banner sent to the null device.
+
+    HiGHS prints its copyright banner on file descriptor 1 when the first Highs object
+    of a process is made; that one is made with fd 1 pointed at the null device, so
+    stdout stays machine-readable (``--json``) and stderr keeps to one line per error.
+    False when highspy does not import. (Apart from :func:`available`: the highspy
+    searches need no cvxpy, whose import and solver probe take most of a second.)
+    """
     try:
         import highspy
     except ImportError:
         return False
-    _swallow_banner(highspy)
-    return NAME in cp.installed_solvers()
-
-
-def _swallow_banner(highspy) -> None:
-    # HiGHS prints its copyright banner on file descriptor 1 when the first Highs object
-    # of a process is made; make that one with fd 1 pointed at the null device, so stdout
-    # stays machine-readable (``--json``) and stderr keeps to one line per error.
     sys.stdout.flush()
     saved = os.dup(1)
     null = os.open(os.devnull, os.O_WRONLY)
@@ -73,6 +80,7 @@ def _swallow_banner(highspy) -> None:
         os.dup2(saved, 1)
         os.close(saved)
         os.close(null)
+    return True
 
 
 @functools.lru_cache(maxsize=1)
