@@ -64,6 +64,24 @@ def test_best_probability_within_budget_equals_enumeration(unit: float) -> None:
             assert json.loads(json.dumps(best.to_dict()))["budget"] == budget
 
 
+def test_budget_search_where_the_loosest_probability_is_below_1e_300() -> None:
+    # Three axes at variance 1e200 when loose: P(loosest) ≈ 2.7e-301, below the 1e-300 the
+    # first solve's target used to be raised to, which made the cheapest assignment
+    # "over budget" and the search report that no assignment fits.
+    problem = AllocationProblem(
+        parameters=("p0", "p1", "p2"), components=("a", "b", "c"), grades=((1, 2),) * 3,
+        variances=tuple(np.outer([1.0, 1e200], np.eye(3)[k]) for k in range(3)),
+        costs=(np.array([2.0, 1.0]), np.array([3.0, 1.0]), np.array([5.0, 1.0])), fixed_variance=np.zeros(3),
+        jacobians=np.eye(3)[None], constraint_names=("s0",), radius=1.0, target=0.5)
+    loosest = float(problem.min_probability(problem.loosest()))
+    assert 0.0 < loosest < 1e-300
+    best = best_probability_within_budget(problem, 3.0)
+    assert best.certified and best.result.cost == 3.0
+    assert best.probability == pytest.approx(loosest, rel=1e-12)
+    full = best_probability_within_budget(problem, 10.0)
+    assert full.probability == pytest.approx(float(problem.min_probability(problem.tightest())), rel=1e-12)
+
+
 def test_budget_below_every_assignment_is_infeasible() -> None:
     problem = random_problem(9, monotone_costs=True)
     cost, _ = _enumerate(problem)

@@ -132,7 +132,7 @@ def _costs_times(problem: AllocationProblem, factor: float) -> AllocationProblem
 def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
     # Scaling every cost by one positive factor keeps the optimum. Costs far below 1
     # (a total of 1e-9) once met absolute tolerances made for costs near 1: the masters
-    # claimed optima up to 3.3 times the least cost.
+    # claimed optima up to 3.3 times the least cost. HiGHS takes a cost of 1e20 for infinite.
     checked = 0
     for seed in range(40):
         problem = _sized(seed)
@@ -142,7 +142,7 @@ def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
         if not optima:
             continue
         least = float(problem.cost(problem.indices_of(optima[0])))
-        for factor in (1e-14, 1e-10, 1e-6, 1e6):
+        for factor in (1e-14, 1e-10, 1e-6, 1e6, 1e22):
             scaled = _costs_times(problem, factor)
             assert brute_force(scaled).grades in optima, f"brute force, seed {seed} × {factor:g}"
             res = _solve(scaled, method=method)
@@ -151,7 +151,56 @@ def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
             assert res.cost == pytest.approx(least * factor, rel=1e-9)
             assert res.lower_bound == pytest.approx(res.cost, rel=1e-9)
             checked += 1
-    assert checked >= 80
+    assert checked >= 100
+
+
+def _one_axis(tight: float, loose: float, target: float) -> AllocationProblem:
+    return AllocationProblem(
+        parameters=("p0",), components=("c0",), grades=((1, 2),), variances=(np.array([[tight], [loose]]),),
+        costs=(np.array([2.0, 1.0]),), fixed_variance=np.zeros(1), jacobians=np.array([[[1.0], [0.0], [0.0]]]),
+        constraint_names=("s0",), radius=1.0, target=target)
+
+
+def _three_axes(loose: float, target: float) -> AllocationProblem:
+    # Each loose axis multiplies P by about 1/√loose: the target decides how many may be loose.
+    return AllocationProblem(
+        parameters=("p0", "p1", "p2"), components=("a", "b", "c"), grades=((1, 2),) * 3,
+        variances=tuple(np.outer([1.0, loose], np.eye(3)[k]) for k in range(3)),
+        costs=(np.array([2.0, 1.0]), np.array([3.0, 1.0]), np.array([5.0, 1.0])), fixed_variance=np.zeros(3),
+        jacobians=np.eye(3)[None], constraint_names=("s0",), radius=1.0, target=target)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize("method", METHODS + ("auto", "cvxpy"))
+def test_targets_at_the_ends_of_the_range_agree_with_brute_force(method: str) -> None:
+    cases = [
+        # A hair from 1, where P is known to a few ulps: the looser grade passes by 1.3e-15
+        # (the cvxpy route's cut at the exact target removed it); here the tighter grade
+        # passes by 2.2e-15 (the cvxpy route's master came out infeasible).
+        _one_axis(0.10**2, 0.15**2, 1 - 2.6165e-11),
+        _one_axis(0.13**2, 1.0, 1 - 1.2e-14),
+        # Tiny targets: the loosest grades fail, so the searches run (their bounds overflowed
+        # or divided by zero below 1e-78 and 1e-162) ...
+        _three_axes(1e80, 1e-100), _three_axes(1e150, 1e-200), _three_axes(1e170, 1e-250), _three_axes(1e40, 1e-40),
+        # ... or pass, and every assignment does.
+        _three_axes(1e80, 1e-130),
+    ]
+    for k, problem in enumerate(cases):
+        oracle = brute_force(problem)
+        res = _solve(problem, method=method)
+        assert res.optimal and res.grades == oracle.grades and res.cost == oracle.cost, f"case {k}"
+        assert problem.meets_target(problem.indices_of(res.grades))
+
+
+def test_when_the_loosest_grades_pass_the_cheapest_grades_are_returned_without_a_search() -> None:
+    for seed in range(20):
+        base = random_problem(600 + seed, n_components=(3, 5), n_grades=(3, 5), infeasible_fraction=0.0)
+        problem = base.with_target(0.5 * float(base.min_probability(base.loosest())))
+        for method in METHODS:
+            res = _solve(problem, method=method)
+            assert res.grades in all_optima(problem), f"{method} seed {seed}"
+            assert res.optimal and res.iterations == 0 and res.nodes == 0
+            assert res.cost == pytest.approx(sum(float(c.min()) for c in problem.costs), abs=1e-12)
 
 
 @pytest.mark.parametrize("method", ("tangent", "lattice", "highspy"))

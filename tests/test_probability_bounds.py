@@ -61,6 +61,16 @@ def test_necessary_bound_is_exact_for_rank_one(p):
     assert ball_probability(1.001 * c * np.outer(u, u), radius) < p
 
 
+@pytest.mark.parametrize("radius", [0.05, 1.0, 40.0])
+def test_necessary_bound_at_tiny_targets_is_the_closed_form_or_no_bound(radius):
+    # Φ⁻¹((1 + p)/2) → p √(π/2) as p → 0, so c → 2 r² / (π p²), which stays a float down to
+    # p ≈ 1e-154 · r; beyond, the bound is inf (none), not a division by an underflowed q².
+    for p in (1e-30, 1e-100, 1e-150):
+        assert necessary_variance_bound(p, radius) == pytest.approx(2.0 * radius**2 / (np.pi * p * p), rel=1e-12)
+    for p in (1e-160, 1e-200, 1e-300, 5e-324):
+        assert necessary_variance_bound(p, radius) == np.inf
+
+
 def test_necessary_bound_holds_for_random_covariances():
     rng = np.random.default_rng(11)
     radius = 1.0

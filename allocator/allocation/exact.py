@@ -100,6 +100,18 @@ class CutPool:
         return True
 
 
+def _necessary_bound(problem: AllocationProblem) -> float:
+    """``c_nec`` at the target less 1e-13 (less 1e-9 of it below 1e-4).
+
+    The probability the searches check is accurate to a few ulps of 1 (about 4e-15) near
+    P = 1, where the relative slack of 1e-9 on the cuts' right-hand side moves P by far
+    less: at the target itself a cut could remove an assignment the check passes (seen at
+    1 − P ≈ 2.6e-11). ``inf`` (no cut) at targets too small for the bound to be a float.
+    """
+    t = problem.target
+    return float(necessary_variance_bound(t - min(1e-13, 1e-9 * t), problem.radius))
+
+
 class _Master:
     """The MILP master: one-hot binaries plus the cuts currently held."""
 
@@ -238,8 +250,7 @@ def _solve(
 
     pool = CutPool() if pool is None else pool
     pool.bind(problem.radius)
-    c_nec = float(necessary_variance_bound(problem.target, problem.radius))
-    master = _Master(problem, c_nec)
+    master = _Master(problem, _necessary_bound(problem))
     counts = {"initial": 0, "eigen": 0, "no_good": 0}
 
     _initial_directions(problem, pool)
@@ -367,18 +378,28 @@ _TANGENT_FROM = 15
 _ENUMERATE_BELOW = 10_000
 
 
+# Costs' total above which a problem is solved scaled down (2^40 ≈ 1.1e12): HiGHS takes a
+# cost of 1e20 or more for infinite (its infinite_cost) and fails on the master.
+_COST_CEILING_EXPONENT = 40
+
+
 def _cost_exponent(problem: AllocationProblem) -> int:
-    """The power of two that lifts the costs' total to [1, 2) when it is below 1, else 0.
+    """The power of two that brings the costs' total into [1, 2^40), or 0 when it lies there.
 
     The masters compare costs with tolerances that are absolute near zero (HiGHS's dual
     feasibility, 1e-7; the closing margin's floor, 1e-9): with costs summing to 1e-9 the
-    masters claimed optima up to 3.3 times the least cost. Scaling by a power of two is
-    exact, so the result carries the problem's own costs.
+    masters claimed optima up to 3.3 times the least cost. At the other end HiGHS takes a
+    cost of 1e20 for infinite. A total below 1 goes to [1, 2), one above 2^40 to
+    [2^39, 2^40). Scaling by a power of two is exact, so the result carries the problem's
+    own costs.
     """
     total = problem.cost_scale
-    if not 0.0 < total < 1.0:
+    if total == 0.0:
         return 0
-    return -math.frexp(total)[1] + 1
+    exponent = math.frexp(total)[1]  # total = m·2^exponent, 0.5 ≤ m < 1
+    if total < 1.0:
+        return 1 - exponent
+    return min(0, _COST_CEILING_EXPONENT - exponent)
 
 
 def _scaled_costs(problem: AllocationProblem, exponent: int) -> AllocationProblem:
@@ -395,6 +416,25 @@ def _unscaled_progress(progress: Callable[[dict], None] | None, exponent: int) -
         return None
     keys = ("lower_bound", "upper_bound")
     return lambda state: progress({**state, **{k: math.ldexp(state[k], -exponent) for k in keys if k in state}})
+
+
+def cheapest_grades(problem: AllocationProblem, start: float | None = None) -> AllocationResult:
+    """The cheapest grade of every component: the least cost when every assignment passes.
+
+    :func:`solve` returns it, proven optimal, when the loosest grades meet the target (P
+    falls as any grade loosens, so then every assignment does); no search is needed, and at
+    targets such as 1e-300 the searches' bounds would not even be floats. ``start`` is the
+    ``time.perf_counter()`` the solve began at (default now).
+    """
+    start = time.perf_counter() if start is None else start
+    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+    probs = problem.probabilities(cheapest)
+    cost = float(problem.cost(cheapest))
+    return AllocationResult(
+        grades=problem.grades_of(cheapest), cost=cost, probability=float(problem.combine(probs).min()),
+        probabilities=dict(zip(problem.constraint_names, map(float, probs))), optimal=True, iterations=0,
+        cuts={}, solve_time_s=time.perf_counter() - start, solver="none (every assignment passes)",
+        status="optimal", target=problem.target, radius=problem.radius, lower_bound=cost, gap=0.0)
 
 
 def solve(
@@ -451,9 +491,9 @@ def solve(
         (:mod:`allocator.allocation.workers`); the result does not depend on timing except
         at the time limit. The other searches run in this process.
 
-    Costs whose total is below 1 are solved scaled by a power of two, which is exact, so
-    that the solvers' tolerances stay small beside them; the result is in the problem's
-    own units.
+    Costs whose total is below 1 or above 2^40 are solved scaled by a power of two, which
+    is exact, so that the solvers' tolerances stay small beside them and no cost reaches
+    HiGHS's infinity (1e20); the result is in the problem's own units.
 
     Returns
     -------
@@ -473,6 +513,7 @@ def solve(
     """
     from allocator.allocation import search
 
+    started = time.perf_counter()
     if method not in METHODS:
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
@@ -493,6 +534,8 @@ def solve(
     probs_t = problem.probabilities(problem.tightest())
     if problem.combine(probs_t).min() < problem.target:
         raise infeasibility_error(problem, probs_t)
+    if problem.meets_target(problem.loosest()):
+        return cheapest_grades(problem, started)
     if method == "auto" and problem.n_assignments * problem.n_constraints <= _ENUMERATE_BELOW:
         # Enumeration in batches is itself a proof and beats any master at this size.
         from allocator.allocation.bruteforce import brute_force

@@ -106,9 +106,19 @@ def _scales(d: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray]:
     return s_lo, s_hi
 
 
+# Below this target no bound is tabulated (all h(w) = inf, no hull rows): the bracket of
+# the bisection grows like 1/target² and leaves the floating-point range near 1e-78, and
+# at such targets nearly every covariance passes, so the rows would cut nothing.
+_LOWEST_TARGET = 1e-30
+
+
 @functools.lru_cache(maxsize=64)
 def _table(target: float) -> np.ndarray:
     w = WEIGHTS
+    if target < _LOWEST_TARGET:
+        none = np.full(len(w), np.inf)
+        none.setflags(write=False)
+        return none
     cells = _initial_cells(_EDGE)
     lb = np.zeros(len(w))
     for level in range(_LEVELS + 1):

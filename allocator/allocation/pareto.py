@@ -15,7 +15,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from allocator.allocation import search
-from allocator.allocation.exact import CutPool, solve
+from allocator.allocation.exact import CutPool, cheapest_grades, solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.errors import AllocatorError, InfeasibleError
@@ -24,6 +24,7 @@ __all__ = ["ParetoPoint", "BudgetResult", "pareto_front", "best_probability_with
 
 # Largest target the problem accepts (targets live in the open interval (0, 1)).
 _TOP = float(np.nextafter(1.0, 0.0))
+_LEAST = math.ulp(0.0)  # the smallest positive target
 
 
 @dataclass
@@ -224,7 +225,7 @@ def best_probability_within_budget(
         nonlocal solves
         solves += 1
         try:
-            return solve(problem.with_target(min(max(t, 1e-300), _TOP)), solver=solver,
+            return solve(problem.with_target(min(max(t, _LEAST), _TOP)), solver=solver,
                          time_limit=time_limit, pool=pool)
         except InfeasibleError:
             return None
@@ -233,8 +234,9 @@ def best_probability_within_budget(
     p_max = float(problem.min_probability(problem.tightest()))
     # Every assignment reaches the loosest one's probability, so this is the cheapest overall.
     # (A hair below it: the loosest assignment's own P, evaluated again inside the search,
-    # may come out an ulp lower on another machine's floating-point kernels.)
-    best = solve_at(p_min * (1.0 - 1e-12))
+    # may come out an ulp lower on another machine's floating-point kernels.) Where that P
+    # underflows to 0 no target is that low; the cheapest grades are the answer there too.
+    best = solve_at(p_min * (1.0 - 1e-12)) if p_min > 0.0 else cheapest_grades(problem)
     if best is None or best.cost > budget + fits_tol:
         least = best.cost if best is not None else math.nan
         raise InfeasibleError(

@@ -298,6 +298,8 @@ class _HullRows:
         room = float(self.h[k]) - float(np.sum(W * self.fixed[i]))
         if room <= 0:
             return None  # unreachable for every assignment; the tightest check reports it
+        if room == math.inf:
+            return None  # no bound at this target (hull._LOWEST_TARGET)
         return np.einsum("rs,nrs->n", W, self.flat[i]) / room
 
     def separate(self, i: int, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

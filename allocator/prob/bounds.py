@@ -76,7 +76,9 @@ def necessary_variance_bound(p: float, radius: float) -> float:
     Returns
     -------
     float
-        The bound c, in the square of the radius unit.
+        The bound c, in the square of the radius unit; ``inf`` (no bound) when it exceeds
+        the floating-point range, which ``c ≈ 2 radius² / (π p²)`` does for p below about
+        1e-154 at radius 1.
 
     Raises
     ------
@@ -88,4 +90,7 @@ def necessary_variance_bound(p: float, radius: float) -> float:
     r = positive_scalar("radius", radius, func)
     # Φ⁻¹((1+p)/2) = √2 erfinv(p); the erfc form keeps p near 1 accurate, since 1 - p is exact.
     q = math.sqrt(2.0) * float(special.erfinv(p) if p < 0.5 else special.erfcinv(1.0 - p))
-    return r * r / (q * q)
+    if q * q > 0.0:
+        return r * r / (q * q)
+    # q² underflows to 0 long before the quotient overflows: divide twice.
+    return r / q / q * r if q > 0.0 else math.inf

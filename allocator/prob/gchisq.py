@@ -229,7 +229,10 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     uu = u[:, :, None]
     a = 1.0 + uu * zr
     b = uu * zi
-    den = a * a + b * b
+    # |1 + u z|² overflows beyond u ≈ 1e154 (P there is below 1e-230): the factor's
+    # modulus and q_i then come out 0, their limits, so the overflow is no error.
+    with np.errstate(over="ignore"):
+        den = a * a + b * b
     modulus = (1.0 / np.sqrt(np.sqrt(den))).prod(axis=1)
     half_arg = 0.5 * np.arctan2(b, a).sum(axis=1)
     cos, sin = np.cos(half_arg), np.sin(half_arg)
