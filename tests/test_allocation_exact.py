@@ -52,7 +52,7 @@ def test_exact_equals_brute_force_on_random_instances() -> None:
         p = problem.probabilities(problem.indices_of(result.grades))
         assert p.min() >= problem.target
         assert result.probability == pytest.approx(p.min(), abs=1e-12)
-        n_cut += result.cuts["no_good"] > 0
+        n_cut += result.cuts.get("no_good", 0) > 0
     # The sample must exercise both the infeasible path and the no-good cut loop.
     assert n_infeasible >= 5
     assert n_cut >= 20
@@ -110,16 +110,23 @@ def test_unreachable_target_names_the_best_probability() -> None:
     assert brute_force(problem) is None
 
 
+KNOWN = exact.KNOWN_OPTIMUM
+
+
 def test_scipy_gives_the_same_answer_as_highs() -> None:
+    searched = 0
     for problem in _instances(12, seed0=2000):
         try:
             a = solve(problem, solver="HIGHS")
         except InfeasibleError:
             continue
         b = solve(problem, solver="SCIPY")
-        assert b.solver == "SCIPY"
+        # Where the cheapest grades pass no solver runs.
+        searched += b.solver != KNOWN
+        assert b.solver in ("SCIPY", KNOWN)
         assert b.cost == pytest.approx(a.cost, abs=1e-9)
         assert problem.min_probability(problem.indices_of(b.grades)) >= problem.target
+    assert searched >= 5
 
 
 def test_fallback_to_scipy_when_highs_fails(monkeypatch: pytest.MonkeyPatch) -> None:

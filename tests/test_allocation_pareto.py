@@ -80,6 +80,33 @@ def test_budget_search_where_the_loosest_probability_is_below_1e_300() -> None:
     assert best.probability == pytest.approx(loosest, rel=1e-12)
     full = best_probability_within_budget(problem, 10.0)
     assert full.probability == pytest.approx(float(problem.min_probability(problem.tightest())), rel=1e-12)
+    # Loose variances of 1e220: P(loosest) underflows to 0, and the cheapest grades meet a
+    # target of 0 (the problem's own is ignored).
+    gone = dataclasses.replace(problem, variances=tuple(np.outer([1.0, 1e220], np.eye(3)[k]) for k in range(3)))
+    assert float(gone.min_probability(gone.loosest())) == 0.0
+    cheap = best_probability_within_budget(gone, 3.0)
+    assert cheap.result.cost == 3.0 and cheap.probability == 0.0 and cheap.result.target == 0.0
+
+
+def test_a_budget_fits_to_the_rounding_of_the_costs_summed_not_of_the_dearest_grade() -> None:
+    # A grade priced 1e6 that no optimum uses must not widen the fit to 1e-6: the cheapest
+    # assignment at P ≥ 0.5 costs 1.4 − 5e-7, and 1.4 is over a budget of 1.3999996.
+    problem = AllocationProblem(
+        parameters=("p0", "p1", "p2"), components=("a", "b", "c"), grades=((1, 2),) * 3,
+        variances=(np.array([[0.01, 0, 0], [0.0101, 0, 0]]), np.array([[0, 0.01, 0], [0, 0.0102, 0]]),
+                   np.array([[0, 0, 0.01], [0, 0, 100.0]])),
+        costs=(np.array([1e6, 0.0]), np.array([1.0, 1.0 - 5e-7]), np.array([0.4, 0.0])),
+        fixed_variance=np.zeros(3), jacobians=np.eye(3)[None], constraint_names=("s0",), radius=0.5, target=0.5)
+    cost, pmin = _enumerate(problem)
+    for budget in (1.3999996, 1.4, 1.3999994):
+        fits = cost <= budget
+        if not fits.any():
+            with pytest.raises(InfeasibleError):
+                best_probability_within_budget(problem, budget)
+            continue
+        best = best_probability_within_budget(problem, budget)
+        assert best.result.cost <= budget, budget
+        assert best.probability == pytest.approx(pmin[fits].max(), abs=1e-12)
 
 
 def test_budget_below_every_assignment_is_infeasible() -> None:

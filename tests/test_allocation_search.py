@@ -102,7 +102,7 @@ def test_proven_optima_equal_brute_force_on_200_instances() -> None:
             elif method == "tangent-lp":
                 n_cut[method] += result.nodes > 1
             else:
-                n_cut[method] += result.cuts["no_good"] > 0
+                n_cut[method] += result.cuts.get("no_good", 0) > 0
     assert largest >= 10**6
     assert n_infeasible >= 15
     assert min(n_cut.values()) >= 40, n_cut
@@ -128,20 +128,22 @@ def _costs_times(problem: AllocationProblem, factor: float) -> AllocationProblem
     return dataclasses.replace(problem, costs=tuple(c * factor for c in problem.costs))
 
 
+def _small_with_optima(seeds: int, most: int):
+    """``(seed, problem, all optima, least cost)`` of the feasible ``_sized`` instances of at most ``most`` assignments."""
+    for seed in range(seeds):
+        problem = _sized(seed)
+        optima = all_optima(problem) if problem.n_assignments <= most else []
+        if optima:
+            yield seed, problem, optima, float(problem.cost(problem.indices_of(optima[0])))
+
+
 @pytest.mark.parametrize("method", METHODS + ("auto", "cvxpy"))
 def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
     # Scaling every cost by one positive factor keeps the optimum. Costs far below 1
     # (a total of 1e-9) once met absolute tolerances made for costs near 1: the masters
     # claimed optima up to 3.3 times the least cost. HiGHS takes a cost of 1e20 for infinite.
     checked = 0
-    for seed in range(40):
-        problem = _sized(seed)
-        if problem.n_assignments > 50_000:
-            continue
-        optima = all_optima(problem)
-        if not optima:
-            continue
-        least = float(problem.cost(problem.indices_of(optima[0])))
+    for seed, problem, optima, least in _small_with_optima(40, 50_000):
         for factor in (1e-14, 1e-10, 1e-6, 1e6, 1e22):
             scaled = _costs_times(problem, factor)
             assert brute_force(scaled).grades in optima, f"brute force, seed {seed} × {factor:g}"
@@ -152,6 +154,47 @@ def test_optima_do_not_depend_on_the_costs_unit(method: str) -> None:
             assert res.lower_bound == pytest.approx(res.cost, rel=1e-9)
             checked += 1
     assert checked >= 100
+
+
+def _with_priced_grade(problem: AllocationProblem, price: float, unit: float = 1.0) -> AllocationProblem:
+    """``problem`` with its costs times ``unit`` and one more component that governs nothing:
+    its tight grade costs ``price`` and is never needed, its loose grade costs 0."""
+    return dataclasses.replace(
+        problem, components=problem.components + ("priced",), grades=problem.grades + ((1, 2),),
+        variances=problem.variances + (np.zeros((2, problem.n_parameters)),),
+        costs=tuple(c * unit for c in problem.costs) + (np.array([price, 0.0]),))
+
+
+@pytest.mark.parametrize("method", METHODS + ("auto", "cvxpy"))
+def test_a_grade_priced_out_of_reach_does_not_set_the_costs_scale(method: str) -> None:
+    # A grade that no optimum can use, priced high (a way of marking it unavailable), may
+    # not decide the scale the solvers see: scaled down by it the costs that matter met
+    # the tolerances near zero; scaled by nothing, 1e20 is HiGHS's infinity. Nor may it
+    # hide costs of 1e-10 from being scaled up.
+    checked = 0
+    for seed, problem, optima, least in _small_with_optima(20, 20_000):
+        for price, unit in ((1e12, 1.0), (1e19, 1.0), (1e25, 1.0), (1.0, 1e-10)):
+            res = _solve(_with_priced_grade(problem, price, unit), method=method)
+            grades = dict(res.grades)
+            assert grades.pop("priced") == 2 and grades in optima, f"seed {seed}, price {price:g}, unit {unit:g}"
+            assert res.optimal and res.cost == pytest.approx(least * unit, rel=1e-9)
+            checked += 1
+    assert checked >= 40
+
+
+def test_brute_force_ties_follow_the_costs_compared() -> None:
+    # Costs 0.4 apart are no tie however dear a grade that is never chosen.
+    base = AllocationProblem(
+        parameters=("p0", "p1"), components=("c1", "c2"), grades=((1, 2), (1, 2)),
+        variances=(np.array([[0.01, 0.0], [0.02, 0.0]]), np.array([[0.0, 0.01], [0.0, 1.0]])),
+        costs=(np.array([1.0, 0.6]), np.array([0.4, 0.0])), fixed_variance=np.zeros(2),
+        jacobians=np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]]), constraint_names=("s0",), radius=0.5,
+        target=0.5)
+    assert base.meets_target(np.array([1, 0])) and not base.meets_target(np.array([1, 1]))
+    for price in (1.0, 1e12, 1e15):
+        problem = _with_priced_grade(base, price)
+        assert brute_force(problem).cost == pytest.approx(1.0, abs=1e-12), price
+        assert all_optima(problem) == [{"c1": 2, "c2": 1, "priced": 2}]
 
 
 def _one_axis(tight: float, loose: float, target: float) -> AllocationProblem:

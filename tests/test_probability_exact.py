@@ -283,6 +283,20 @@ def test_degenerate_covariance_and_arguments():
     assert abs(ball_probability(cov, 1.0) - ball_probability(np.diag([1.0, 0.5, 0.0]), 1.0)) < 1e-15
 
 
+def test_gradient_where_the_square_overflows_keeps_its_value() -> None:
+    # |1 + u z|² overflows beyond u ≈ 1e154 while |1 + u z| does not: the gradient's value
+    # there is the probability itself, not 0 (which made the tangent planes 0/0).
+    from allocator.prob.gchisq import ball_probability_gradient
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for s in (1e150, 1e154, 1e160, 1e200):
+            cov = np.diag([s, 1.0, 1.0])[None]
+            value, grad = ball_probability_gradient(cov, 1.0)
+            assert value[0] == pytest.approx(ball_probability(cov[0], 1.0), rel=1e-12)
+            assert value[0] > 0 and np.all(np.isfinite(grad)) and grad[0, 1, 1] < 0
+
+
 def test_huge_scales_are_scale_free_and_silent():
     """P depends on Σ / r² only; at radii where ``_U_MAX · r²`` overflows (r ≳ 1e29) the
     range check must still hold, and quietly."""

@@ -29,50 +29,50 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
         yield np.stack(np.unravel_index(flat, sizes), axis=1).astype(np.int64)
 
 
-def _evaluate(problem: AllocationProblem, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Costs ``(b,)`` and probabilities ``(b, m)`` of a chunk of assignments."""
+def _evaluate(problem: AllocationProblem, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Costs ``(b,)``, their tie tolerances ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
     var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
     cost = np.zeros(idx.shape[0])
+    size = np.zeros(idx.shape[0])
     for j in range(problem.n_components):
         var += problem.variances[j][idx[:, j]]
         cost += problem.costs[j][idx[:, j]]
+        size += np.abs(problem.costs[j][idx[:, j]])
     jac = problem.jacobians
     cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
     p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
-    return cost, p
-
-
-def _tie_tolerance(problem: AllocationProblem) -> float:
-    # Costs that differ only by summation rounding are the same cost. The rounding follows
-    # the summands' size, not 1, so that costs far below 1 keep their order.
-    return 1e-12 * problem.cost_scale
+    # Costs that differ only by summation rounding are the same cost; the rounding follows
+    # the size of the costs summed, not 1, so that costs in any unit keep their order.
+    return cost, 1e-12 * size, p
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     """Every feasible assignment whose cost equals the least feasible cost.
 
-    Costs within ``1e-12·Σ_j max_g |c_jg|`` of the least count as equal. Empty when no
-    assignment meets the target.
+    Costs within ``1e-12·Σ_j |c_j|`` of the least (the size of the costs summed) count
+    as equal. Empty when no assignment meets the target.
     """
-    best, tie = np.inf, _tie_tolerance(problem)
-    found: list[tuple[float, np.ndarray]] = []
+    best, best_tie = np.inf, 0.0
+    found: list[tuple[float, float, np.ndarray]] = []
     for idx in enumerate_assignments(problem):
-        cost, p = _evaluate(problem, idx)
+        cost, tie, p = _evaluate(problem, idx)
         ok = problem.combine(p).min(axis=1) >= problem.target
         if not ok.any():
             continue
-        best = min(best, float(cost[ok].min()))
-        near = ok & (cost <= best + tie)
-        found.extend(zip(cost[near].tolist(), idx[near]))
-    return [problem.grades_of(row) for c, row in found if c <= best + tie]
+        r = int(np.flatnonzero(ok)[np.argmin(cost[ok])])
+        if cost[r] < best:
+            best, best_tie = float(cost[r]), float(tie[r])
+        near = ok & (cost <= best + np.maximum(tie, best_tie))
+        found.extend(zip(cost[near].tolist(), tie[near].tolist(), idx[near]))
+    return [problem.grades_of(row) for c, t, row in found if c <= best + max(t, best_tie)]
 
 
 def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """The least-cost assignment meeting the target, by trying every assignment.
 
-    Ties (costs equal to ``1e-12·Σ_j max_g |c_jg|``) are broken explicitly: the highest
-    smallest-probability wins, then the lexicographically first grade indices. Other
-    optima may exist; ``all_optima`` lists them.
+    Ties (costs equal to within ``1e-12·Σ_j |c_j|``, the size of the costs summed) are
+    broken explicitly: the highest smallest-probability wins, then the lexicographically
+    first grade indices. Other optima may exist; ``all_optima`` lists them.
 
     Returns
     -------
@@ -81,21 +81,20 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
         of assignments evaluated.
     """
     start = time.perf_counter()
-    best_cost, best_p, best_idx, best_probs = np.inf, -np.inf, None, None
-    tie = _tie_tolerance(problem)
+    best_cost, best_tie, best_p, best_idx, best_probs = np.inf, 0.0, -np.inf, None, None
     for idx in enumerate_assignments(problem):
-        cost, p = _evaluate(problem, idx)
+        cost, tie, p = _evaluate(problem, idx)
         pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():
             continue
-        c_min = float(cost[ok].min())
-        tied = np.flatnonzero(ok & (cost <= c_min + tie))
+        least = int(np.flatnonzero(ok)[np.argmin(cost[ok])])
+        tied = np.flatnonzero(ok & (cost <= cost[least] + np.maximum(tie, tie[least])))
         # np.argmax keeps the first (lexicographically smallest) of equal probabilities.
         r = int(tied[np.argmax(pmin[tied])])
-        c = float(cost[r])
-        if c < best_cost - tie or (abs(c - best_cost) <= tie and pmin[r] > best_p):
-            best_cost, best_p, best_idx, best_probs = c, float(pmin[r]), idx[r].copy(), p[r]
+        c, t = float(cost[r]), max(float(tie[r]), best_tie)
+        if c < best_cost - t or (abs(c - best_cost) <= t and pmin[r] > best_p):
+            best_cost, best_tie, best_p, best_idx, best_probs = c, float(tie[r]), float(pmin[r]), idx[r].copy(), p[r]
     if best_idx is None:
         return None
     return AllocationResult(

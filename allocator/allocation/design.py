@@ -474,8 +474,8 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
             bound = solve(low, solver=solver, time_limit=time_limit).cost
         except InfeasibleError:
             bound = float("inf")  # cannot happen with a feasible design; kept honest
-    # Relative to the costs' size, not 1: costs in any unit, however small, keep the test.
-    proven = bool(enumerated) or (lower_bound and bound >= cost - 1e-9 * max(raw.cost_scale, abs(cost)))
+    # Relative to the costs compared, not 1: costs in any unit, however small, keep the test.
+    proven = bool(enumerated) or (lower_bound and bound >= cost - 1e-9 * max(abs(cost), abs(bound)))
     probabilities = dict(zip(raw.constraint_names, map(float, evaluator.probabilities(chosen))))
     return AllocationResult(
         grades=chosen, cost=cost, probability=evaluator.value(chosen), probabilities=probabilities,

@@ -378,37 +378,46 @@ _TANGENT_FROM = 15
 _ENUMERATE_BELOW = 10_000
 
 
-# Costs' total above which a problem is solved scaled down (2^40 ≈ 1.1e12): HiGHS takes a
-# cost of 1e20 or more for infinite (its infinite_cost) and fails on the master.
+# The magnitude of the costs that matter is brought into [1, 2^40]: the masters compare
+# costs with tolerances that are absolute near zero (HiGHS's dual feasibility, 1e-7; the
+# closing margin's floor, 1e-9), which with costs summing to 1e-9 let them claim optima up
+# to 3.3 times the least cost, and HiGHS takes a cost of 1e20 for infinite.
 _COST_CEILING_EXPONENT = 40
 
 
-def _cost_exponent(problem: AllocationProblem) -> int:
-    """The power of two that brings the costs' total into [1, 2^40), or 0 when it lies there.
+def _normalised(problem: AllocationProblem, first: np.ndarray) -> tuple[AllocationProblem, int] | None:
+    """The problem with the costs the solvers see, and the power of two they were scaled by.
 
-    The masters compare costs with tolerances that are absolute near zero (HiGHS's dual
-    feasibility, 1e-7; the closing margin's floor, 1e-9): with costs summing to 1e-9 the
-    masters claimed optima up to 3.3 times the least cost. At the other end HiGHS takes a
-    cost of 1e20 for infinite. A total below 1 goes to [1, 2), one above 2^40 to
-    [2^39, 2^40). Scaling by a power of two is exact, so the result carries the problem's
-    own costs.
+    ``first`` is a passing assignment dearer than ``L = Σ_j min_g c_jg``, so that every
+    optimum costs between ``L`` and its cost ``U``. A grade dearer than its component's
+    cheapest by more than ``U − L`` can never be part of an optimum; its cost is capped at
+    ``2 (U − L)`` above that cheapest (which keeps it out of every optimum and makes every
+    cost a lower bound of the true one, so bounds stay certified). The costs are then
+    scaled by the power of two that brings ``max(|L|, |U|)``, the size of the costs an
+    optimum can have, into [1, 2^40]; a grade priced out of reach does not set the scale.
+    ``None`` when neither changes anything.
     """
-    total = problem.cost_scale
-    if total == 0.0:
-        return 0
-    exponent = math.frexp(total)[1]  # total = m·2^exponent, 0.5 ≤ m < 1
-    if total < 1.0:
-        return 1 - exponent
-    return min(0, _COST_CEILING_EXPONENT - exponent)
+    low = float(sum(float(np.min(c)) for c in problem.costs))
+    high = float(problem.cost(first))
+    caps = [float(np.min(c)) + 2.0 * (high - low) for c in problem.costs]
+    capped = tuple(np.minimum(c, cap) for c, cap in zip(problem.costs, caps))
+    size = max(abs(low), abs(high))
+    exponent = math.frexp(size)[1]  # size = m·2^exponent, 0.5 ≤ m < 1
+    exponent = 1 - exponent if size < 1.0 else min(0, _COST_CEILING_EXPONENT - exponent)
+    if exponent == 0 and all(np.array_equal(a, b) for a, b in zip(capped, problem.costs)):
+        return None
+    return dataclasses.replace(problem, costs=tuple(np.ldexp(c, exponent) for c in capped)), exponent
 
 
-def _scaled_costs(problem: AllocationProblem, exponent: int) -> AllocationProblem:
-    return dataclasses.replace(problem, costs=tuple(np.ldexp(c, exponent) for c in problem.costs))
-
-
-def _unscaled(result: AllocationResult, exponent: int) -> AllocationResult:
-    return dataclasses.replace(result, cost=math.ldexp(result.cost, -exponent),
-                               lower_bound=math.ldexp(result.lower_bound, -exponent))
+def _restored(result: AllocationResult, problem: AllocationProblem, exponent: int) -> AllocationResult:
+    """A result of the normalised problem in ``problem``'s costs (recomputed, not rescaled:
+    a scaled cost may have left the floating-point range)."""
+    cost = float(problem.cost(problem.indices_of(result.grades)))
+    bound = min(cost, math.ldexp(result.lower_bound, -exponent))
+    if result.optimal:
+        return dataclasses.replace(result, cost=cost, lower_bound=cost, gap=0.0)
+    gap = (cost - bound) / max(abs(cost), 1e-300) if math.isfinite(bound) else result.gap
+    return dataclasses.replace(result, cost=cost, lower_bound=bound, gap=gap)
 
 
 def _unscaled_progress(progress: Callable[[dict], None] | None, exponent: int) -> Callable[[dict], None] | None:
@@ -418,22 +427,26 @@ def _unscaled_progress(progress: Callable[[dict], None] | None, exponent: int) -
     return lambda state: progress({**state, **{k: math.ldexp(state[k], -exponent) for k in keys if k in state}})
 
 
-def cheapest_grades(problem: AllocationProblem, start: float | None = None) -> AllocationResult:
-    """The cheapest grade of every component: the least cost when every assignment passes.
+KNOWN_OPTIMUM = "none (no assignment is cheaper)"
+"""``AllocationResult.solver`` of a result that needed no search (:func:`known_optimum`)."""
 
-    :func:`solve` returns it, proven optimal, when the loosest grades meet the target (P
-    falls as any grade loosens, so then every assignment does); no search is needed, and at
-    targets such as 1e-300 the searches' bounds would not even be floats. ``start`` is the
-    ``time.perf_counter()`` the solve began at (default now).
+
+def known_optimum(problem: AllocationProblem, point: np.ndarray, start: float | None = None) -> AllocationResult:
+    """``point``, a passing assignment that no other can beat, as a proven optimum.
+
+    :func:`solve` returns the cheapest grades of all so when they pass, and a passing
+    assignment that costs ``Σ_j min_g c_jg``; no search is needed (at targets such as 1e-300
+    the searches' bounds would not even be floats). ``start`` is the ``time.perf_counter()``
+    the solve began at (default now).
     """
     start = time.perf_counter() if start is None else start
-    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
-    probs = problem.probabilities(cheapest)
-    cost = float(problem.cost(cheapest))
+    point = np.asarray(point, dtype=np.int64)
+    probs = problem.probabilities(point)
+    cost = float(problem.cost(point))
     return AllocationResult(
-        grades=problem.grades_of(cheapest), cost=cost, probability=float(problem.combine(probs).min()),
+        grades=problem.grades_of(point), cost=cost, probability=float(problem.combine(probs).min()),
         probabilities=dict(zip(problem.constraint_names, map(float, probs))), optimal=True, iterations=0,
-        cuts={}, solve_time_s=time.perf_counter() - start, solver="none (every assignment passes)",
+        cuts={}, solve_time_s=time.perf_counter() - start, solver=KNOWN_OPTIMUM,
         status="optimal", target=problem.target, radius=problem.radius, lower_bound=cost, gap=0.0)
 
 
@@ -491,9 +504,12 @@ def solve(
         (:mod:`allocator.allocation.workers`); the result does not depend on timing except
         at the time limit. The other searches run in this process.
 
-    Costs whose total is below 1 or above 2^40 are solved scaled by a power of two, which
-    is exact, so that the solvers' tolerances stay small beside them and no cost reaches
-    HiGHS's infinity (1e20); the result is in the problem's own units.
+    When the cheapest grades pass they are returned without a search. Costs in any unit:
+    where the cheapest grades' total is below 1 or some costs exceed 2^40 in all, grades
+    that no optimum can use are priced down to just out of reach and the costs scaled by
+    the power of two that brings those an optimum can have into [1, 2^40], so that the
+    solvers' absolute tolerances stay small beside them and no cost reaches HiGHS's
+    infinity (1e20); the result's cost is recomputed in the problem's own units.
 
     Returns
     -------
@@ -518,24 +534,39 @@ def solve(
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise SolverError(f"workers = {workers!r}; allowed: a whole number of processes >= 1")
-    exponent = _cost_exponent(problem)
-    if exponent:
-        found = solve(_scaled_costs(problem, exponent), solver=solver, time_limit=time_limit,
-                      strengthen=strengthen, method=method, pool=pool,
-                      progress=_unscaled_progress(progress, exponent), workers=workers)
-        return _unscaled(found, exponent)
     use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
-    if not use_highspy:
-        return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
-                      pool=pool if isinstance(pool, CutPool) else None)
-    if not (isinstance(time_limit, (int, float)) and time_limit > 0):
+    if use_highspy and not (isinstance(time_limit, (int, float)) and time_limit > 0):
         raise SolverError(f"time_limit = {time_limit!r} s; allowed: a number of seconds > 0")
     probs_t = problem.probabilities(problem.tightest())
     if problem.combine(probs_t).min() < problem.target:
         raise infeasibility_error(problem, probs_t)
-    if problem.meets_target(problem.loosest()):
-        return cheapest_grades(problem, started)
+    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+    if problem.meets_target(cheapest):
+        return known_optimum(problem, cheapest, started)
+    low = float(sum(float(np.min(c)) for c in problem.costs))
+    if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
+        first = search._repair(problem, cheapest)
+        if float(problem.cost(first)) <= low:
+            return known_optimum(problem, first, started)
+        normalised = _normalised(problem, first)
+        if normalised is not None:
+            found = _route(normalised[0], use_highspy, solver=solver, time_limit=time_limit,
+                           strengthen=strengthen, method=method, pool=pool,
+                           progress=_unscaled_progress(progress, normalised[1]), workers=workers)
+            return _restored(found, problem, normalised[1])
+    return _route(problem, use_highspy, solver=solver, time_limit=time_limit, strengthen=strengthen,
+                  method=method, pool=pool, progress=progress, workers=workers)
+
+
+def _route(problem: AllocationProblem, use_highspy: bool, *, solver: str, time_limit: float, strengthen: bool,
+           method: str, pool: object | None, progress: object | None, workers: int) -> AllocationResult:
+    """The search :func:`solve` chose, on a problem whose tightest grades pass."""
+    from allocator.allocation import search
+
+    if not use_highspy:
+        return _solve(problem, solver=solver, time_limit=time_limit, strengthen=strengthen,
+                      pool=pool if isinstance(pool, CutPool) else None)
     if method == "auto" and problem.n_assignments * problem.n_constraints <= _ENUMERATE_BELOW:
         # Enumeration in batches is itself a proof and beats any master at this size.
         from allocator.allocation.bruteforce import brute_force

@@ -7,6 +7,7 @@ target above ``p``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from allocator.allocation import search
-from allocator.allocation.exact import CutPool, cheapest_grades, solve
+from allocator.allocation.exact import CutPool, known_optimum, solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.result import AllocationResult
 from allocator.errors import AllocatorError, InfeasibleError
@@ -216,7 +217,10 @@ def best_probability_within_budget(
     if not (isinstance(budget, (int, float, np.floating)) and math.isfinite(budget)):
         raise AllocatorError(f"budget {budget!r}; allowed: a finite cost")
     budget = float(budget)
-    fits_tol = 1e-12 * max(problem.cost_scale, abs(budget))
+    # Summation rounding follows the size of the costs summed, not 1 (costs in any unit).
+    def fits(res: AllocationResult) -> bool:
+        held = sum(abs(float(c[k])) for c, k in zip(problem.costs, problem.indices_of(res.grades)))
+        return res.cost <= budget + 1e-12 * max(abs(budget), held)
     persistent = str(solver).upper() == "HIGHS" and search.available()
     pool: object = search.SearchPool() if persistent else CutPool()
     solves = 0
@@ -236,8 +240,12 @@ def best_probability_within_budget(
     # (A hair below it: the loosest assignment's own P, evaluated again inside the search,
     # may come out an ulp lower on another machine's floating-point kernels.) Where that P
     # underflows to 0 no target is that low; the cheapest grades are the answer there too.
-    best = solve_at(p_min * (1.0 - 1e-12)) if p_min > 0.0 else cheapest_grades(problem)
-    if best is None or best.cost > budget + fits_tol:
+    if p_min > 0.0:
+        best = solve_at(p_min * (1.0 - 1e-12))
+    else:
+        cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+        best = dataclasses.replace(known_optimum(problem, cheapest), target=0.0)
+    if best is None or not fits(best):
         least = best.cost if best is not None else math.nan
         raise InfeasibleError(
             f"budget {budget:.6g} is below the least cost {least:.6g} of any grade assignment; "
@@ -254,7 +262,7 @@ def best_probability_within_budget(
         gap_small = hi - lo <= max(1e-4, 4 * resolution)
         t = lo + resolution if gap_small else 0.5 * (lo + hi)
         res = solve_at(t)
-        if res is not None and res.cost <= budget + fits_tol:
+        if res is not None and fits(res):
             best, lo = res, res.probability
         else:
             hi = t

@@ -242,7 +242,9 @@ class TangentCuts:
             return []
         wanted = label[pick]
         # −∂ log P_i / ∂u_jk = −v̄_jk j_ikᵀ G_i j_ik / P_i ≥ 0 (G is negative semi-definite).
-        s = -np.einsum("irk,irs,isk->ik", jac, grad, jac) / prob[:, None]  # (rows, n)
+        # A probability that underflowed to 0 gives no slope (0, not 0/0).
+        slope = -np.einsum("irk,irs,isk->ik", jac, grad, jac)
+        s = np.divide(slope, prob[:, None], out=np.zeros_like(slope), where=prob[:, None] > 0)  # (rows, n)
         s = np.maximum(s, 0.0)[:, self.pair_parameter]  # (m, K)
         live = self.own & (vpair[None, :] > 0)
         with np.errstate(divide="ignore"):

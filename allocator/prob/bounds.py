@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import sys
 
 from allocator import _lazy_module
 
@@ -90,7 +91,7 @@ def necessary_variance_bound(p: float, radius: float) -> float:
     r = positive_scalar("radius", radius, func)
     # Φ⁻¹((1+p)/2) = √2 erfinv(p); the erfc form keeps p near 1 accurate, since 1 - p is exact.
     q = math.sqrt(2.0) * float(special.erfinv(p) if p < 0.5 else special.erfcinv(1.0 - p))
-    if q * q > 0.0:
+    if q * q >= sys.float_info.min:
         return r * r / (q * q)
-    # q² underflows to 0 long before the quotient overflows: divide twice.
-    return r / q / q * r if q > 0.0 else math.inf
+    # q² is subnormal (imprecise) or 0 long before the quotient overflows: divide instead.
+    return (r / q) * (r / q) if q > 0.0 else math.inf

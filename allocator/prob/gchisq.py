@@ -229,11 +229,20 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     uu = u[:, :, None]
     a = 1.0 + uu * zr
     b = uu * zi
-    # |1 + u z|² overflows beyond u ≈ 1e154 (P there is below 1e-230): the factor's
-    # modulus and q_i then come out 0, their limits, so the overflow is no error.
     with np.errstate(over="ignore"):
         den = a * a + b * b
-    modulus = (1.0 / np.sqrt(np.sqrt(den))).prod(axis=1)
+    # |1 + u z|² overflows beyond u ≈ 1e154: there |1 + u z| itself (hypot) still is a float.
+    wide = ~np.isfinite(den)
+    if wide.any():
+        r = np.hypot(a, b)
+        safe = np.where(wide, 1.0, den)
+        modulus = np.where(wide, 1.0 / np.sqrt(r), 1.0 / np.sqrt(np.sqrt(safe))).prod(axis=1)
+        qr = np.where(wide, (zr * (a / r) + zi * (b / r)) / r, (zr * a + zi * b) / safe)
+        qi = np.where(wide, (zi * (a / r) - zr * (b / r)) / r, (zi * a - zr * b) / safe)
+    else:
+        modulus = (1.0 / np.sqrt(np.sqrt(den))).prod(axis=1)
+        qr = (zr * a + zi * b) / den
+        qi = (zi * a - zr * b) / den
     half_arg = 0.5 * np.arctan2(b, a).sum(axis=1)
     cos, sin = np.cos(half_arg), np.sin(half_arg)
     # h = c · exp(−i Σ arg / 2); value = Re(h) · modulus, derivative = −½ Re(h q_i) · modulus
@@ -241,8 +250,6 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     hr = cr * cos + ci * sin
     hi = ci * cos - cr * sin
     value = (modulus * hr).sum(axis=1)
-    qr = (zr * a + zi * b) / den
-    qi = (zi * a - zr * b) / den
     grad = -0.5 * (modulus[:, None, :] * (hr[:, None, :] * qr - hi[:, None, :] * qi)).sum(axis=2)
     return value, grad
 
