@@ -434,8 +434,8 @@ KNOWN_OPTIMUM = "none (no assignment is cheaper)"
 def known_optimum(problem: AllocationProblem, point: np.ndarray, start: float | None = None) -> AllocationResult:
     """``point``, a passing assignment that no other can beat, as a proven optimum.
 
-    :func:`solve` returns the cheapest grades of all so when they pass, and a passing
-    assignment that costs ``Σ_j min_g c_jg``; no search is needed (at targets such as 1e-300
+    :func:`solve` returns it for the cheapest grades when they pass, and for a passing
+    assignment that costs ``Σ_j min_g c_jg``: no search is needed (at targets such as 1e-300
     the searches' bounds would not even be floats). ``start`` is the ``time.perf_counter()``
     the solve began at (default now).
     """
