@@ -563,7 +563,7 @@ def tangent_search(
     n_grades = np.array(problem.n_grades, dtype=np.int64)
     costs = problem.costs
 
-    cheapest = np.array([int(np.argmin(c)) for c in costs], dtype=np.int64)
+    cheapest = problem.cheapest()
     best = _repair(problem, cheapest)
     best_cost = float(problem.cost(best))
     lp = _CutLP(problem, best)

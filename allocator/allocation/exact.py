@@ -385,11 +385,11 @@ _ENUMERATE_BELOW = 10_000
 _COST_CEILING_EXPONENT = 40
 
 
-def _normalised(problem: AllocationProblem, first: np.ndarray) -> tuple[AllocationProblem, int] | None:
+def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tuple[AllocationProblem, int] | None:
     """The problem with the costs the solvers see, and the power of two they were scaled by.
 
-    ``first`` is a passing assignment dearer than ``L = Σ_j min_g c_jg``, so that every
-    optimum costs between ``L`` and its cost ``U``. A grade dearer than its component's
+    ``low`` is ``L = Σ_j min_g c_jg`` and ``first`` a passing assignment dearer than that,
+    so that every optimum costs between ``L`` and its cost ``U``. A grade dearer than its component's
     cheapest by more than ``U − L`` can never be part of an optimum; its cost is capped at
     ``2 (U − L)`` above that cheapest (which keeps it out of every optimum and makes every
     cost a lower bound of the true one, so bounds stay certified). The costs are then
@@ -397,7 +397,6 @@ def _normalised(problem: AllocationProblem, first: np.ndarray) -> tuple[Allocati
     optimum can have, into [1, 2^40]; a grade priced out of reach does not set the scale.
     ``None`` when neither changes anything.
     """
-    low = float(sum(float(np.min(c)) for c in problem.costs))
     high = float(problem.cost(first))
     caps = [float(np.min(c)) + 2.0 * (high - low) for c in problem.costs]
     capped = tuple(np.minimum(c, cap) for c, cap in zip(problem.costs, caps))
@@ -541,15 +540,15 @@ def solve(
     probs_t = problem.probabilities(problem.tightest())
     if problem.combine(probs_t).min() < problem.target:
         raise infeasibility_error(problem, probs_t)
-    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+    cheapest = problem.cheapest()
     if problem.meets_target(cheapest):
         return known_optimum(problem, cheapest, started)
-    low = float(sum(float(np.min(c)) for c in problem.costs))
+    low = float(problem.cost(cheapest))
     if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
         first = search._repair(problem, cheapest)
         if float(problem.cost(first)) <= low:
             return known_optimum(problem, first, started)
-        normalised = _normalised(problem, first)
+        normalised = _normalised(problem, low, first)
         if normalised is not None:
             found = _route(normalised[0], use_highspy, solver=solver, time_limit=time_limit,
                            strengthen=strengthen, method=method, pool=pool,

@@ -290,7 +290,7 @@ def lattice_search(
     target = problem.target
     n_grades = np.array(problem.n_grades, dtype=np.int64)
     J = problem.n_components
-    cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
+    cheapest = problem.cheapest()
 
     best = _greedy(problem, cheapest)
     best_cost = float(problem.cost(best))

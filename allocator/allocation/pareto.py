@@ -243,8 +243,7 @@ def best_probability_within_budget(
     if p_min > 0.0:
         best = solve_at(p_min * (1.0 - 1e-12))
     else:
-        cheapest = np.array([int(np.argmin(c)) for c in problem.costs], dtype=np.int64)
-        best = dataclasses.replace(known_optimum(problem, cheapest), target=0.0)
+        best = dataclasses.replace(known_optimum(problem, problem.cheapest()), target=0.0)
     if best is None or not fits(best):
         least = best.cost if best is not None else math.nan
         raise InfeasibleError(

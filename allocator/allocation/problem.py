@@ -316,6 +316,11 @@ class AllocationProblem:
         """Grade indices of the all-loosest assignment."""
         return np.array(self.n_grades, dtype=np.int64) - 1
 
+    def cheapest(self) -> np.ndarray:
+        """Grade indices of each component's cheapest grade (the tightest of equal costs);
+        its cost ``Σ_j min_g c_jg`` is below every assignment's."""
+        return np.array([int(np.argmin(c)) for c in self.costs], dtype=np.int64)
+
     # ------------------------------------------------------------- evaluation
     def cost(self, indices: np.ndarray) -> np.ndarray | float:
         """Cost of one assignment ``(J,)`` or a batch ``(b, J)`` of grade indices."""
