@@ -182,6 +182,30 @@ def test_a_grade_priced_out_of_reach_does_not_set_the_costs_scale(method: str) -
     assert checked >= 40
 
 
+def _with_offsets(problem: AllocationProblem, offset: float) -> AllocationProblem:
+    """``problem`` with ``offset`` times (1, 2, 3, …) added to every grade of its components."""
+    return dataclasses.replace(problem, costs=tuple(c + offset * (j + 1) for j, c in enumerate(problem.costs)))
+
+
+@pytest.mark.parametrize("method", METHODS + ("auto", "cvxpy"))
+def test_a_large_cost_per_component_does_not_hide_the_premiums(method: str) -> None:
+    # A fixed cost per component (the part itself) changes no optimum. The closing margins
+    # are relative to the total: with 1e8 on every component and premiums of ~1–10 a box
+    # closed 0.49 short of the least cost; with 1e12 the margins, and brute force's ties,
+    # outgrow the premiums.
+    checked = 0
+    for seed, problem, optima, least in _small_with_optima(30, 20_000):
+        for offset in (1e8, 1e12):
+            shifted = _with_offsets(problem, offset)
+            assert brute_force(shifted).grades in optima, f"brute force, seed {seed}, offset {offset:g}"
+            res = _solve(shifted, method=method)
+            assert res.optimal and res.grades in optima, f"seed {seed}, offset {offset:g}"
+            assert res.cost == float(shifted.cost(shifted.indices_of(res.grades)))
+            assert res.lower_bound == res.cost and res.gap == 0.0
+            checked += 1
+    assert checked >= 30
+
+
 def test_brute_force_ties_follow_the_costs_compared() -> None:
     # Costs 0.4 apart are no tie however dear a grade that is never chosen.
     base = AllocationProblem(

@@ -29,33 +29,38 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
         yield np.stack(np.unravel_index(flat, sizes), axis=1).astype(np.int64)
 
 
-def _evaluate(problem: AllocationProblem, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Costs ``(b,)``, their tie tolerances ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
+def _evaluate(problem: AllocationProblem, idx: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Costs ``(b,)``, the same above the cheapest grades ``(b,)``, the tie tolerances of
+    the latter ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
     var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
     cost = np.zeros(idx.shape[0])
-    size = np.zeros(idx.shape[0])
+    extra = np.zeros(idx.shape[0])
     for j in range(problem.n_components):
         var += problem.variances[j][idx[:, j]]
         cost += problem.costs[j][idx[:, j]]
-        size += np.abs(problem.costs[j][idx[:, j]])
+        extra += (problem.costs[j] - problem.costs[j].min())[idx[:, j]]
     jac = problem.jacobians
     cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
     p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
-    # Costs that differ only by summation rounding are the same cost; the rounding follows
-    # the size of the costs summed, not 1, so that costs in any unit keep their order.
-    return cost, 1e-12 * size, p
+    # Assignments are compared by their cost above the cheapest grades, a sum of
+    # non-negative terms: a fixed cost per component (1e12 beside premiums of 1) then
+    # drops out instead of setting the rounding. Costs that differ only by summation
+    # rounding are the same cost; the rounding follows the size of the costs summed, not 1,
+    # so that costs in any unit keep their order.
+    return cost, extra, 1e-12 * extra, p
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     """Every feasible assignment whose cost equals the least feasible cost.
 
-    Costs within ``1e-12·Σ_j |c_j|`` of the least (the size of the costs summed) count
-    as equal. Empty when no assignment meets the target.
+    Costs whose excesses over the cheapest grades are within ``1e-12`` of each other
+    (relative) count as equal. Empty when no assignment meets the target.
     """
     best, best_tie = np.inf, 0.0
     found: list[tuple[float, float, np.ndarray]] = []
     for idx in enumerate_assignments(problem):
-        cost, tie, p = _evaluate(problem, idx)
+        _, cost, tie, p = _evaluate(problem, idx)
         ok = problem.combine(p).min(axis=1) >= problem.target
         if not ok.any():
             continue
@@ -70,8 +75,8 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
 def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """The least-cost assignment meeting the target, by trying every assignment.
 
-    Ties (costs equal to within ``1e-12·Σ_j |c_j|``, the size of the costs summed) are
-    broken explicitly: the highest smallest-probability wins, then the lexicographically
+    Assignments are compared by their cost above the cheapest grades, ``Σ_j (c_j − min c_j)``;
+    ties (excesses equal to within a relative ``1e-12``) are broken explicitly: the highest smallest-probability wins, then the lexicographically
     first grade indices. Other optima may exist; ``all_optima`` lists them.
 
     Returns
@@ -83,7 +88,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     start = time.perf_counter()
     best_cost, best_tie, best_p, best_idx, best_probs = np.inf, 0.0, -np.inf, None, None
     for idx in enumerate_assignments(problem):
-        cost, tie, p = _evaluate(problem, idx)
+        _, cost, tie, p = _evaluate(problem, idx)
         pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():
@@ -99,7 +104,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
         return None
     return AllocationResult(
         grades=problem.grades_of(best_idx),
-        cost=best_cost,
+        cost=float(problem.cost(best_idx)),
         probability=best_p,
         probabilities=dict(zip(problem.constraint_names, map(float, best_probs))),
         optimal=True,

@@ -383,47 +383,76 @@ _ENUMERATE_BELOW = 10_000
 # closing margin's floor, 1e-9), which with costs summing to 1e-9 let them claim optima up
 # to 3.3 times the least cost, and HiGHS takes a cost of 1e20 for infinite.
 _COST_CEILING_EXPONENT = 40
+# Costs are measured from each component's cheapest grade where the cheapest total exceeds
+# this many times the costs' spread Σ_j (max_g c_jg − min_g c_jg): the closing margins are
+# relative to the total, and with 1e8 on every component and premiums of ~10 the tangent
+# search had closed boxes 0.25–0.48 short of the least cost.
+_OFFSET_RATIO = 2.0**10
 
 
-def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tuple[AllocationProblem, int] | None:
-    """The problem with the costs the solvers see, and the power of two they were scaled by.
+@dataclass(frozen=True)
+class _Units:
+    """How the costs the solvers see map back to the problem's: ``c = c' · 2^-exponent + shift``
+    for a total (``shift`` is the sum of the per-component cheapest costs taken off, or 0)."""
+
+    exponent: int
+    shift: float
+
+    def total(self, value: float) -> float:
+        return math.ldexp(value, -self.exponent) + self.shift
+
+
+def _offsets_dominate(problem: AllocationProblem, low: float) -> bool:
+    spread = sum(float(np.max(c) - np.min(c)) for c in problem.costs)
+    return abs(low) > _OFFSET_RATIO * spread
+
+
+def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tuple[AllocationProblem, _Units] | None:
+    """The problem with the costs the solvers see, and how their totals map back.
 
     ``low`` is ``L = Σ_j min_g c_jg`` and ``first`` a passing assignment dearer than that,
     so that every optimum costs between ``L`` and its cost ``U``. A grade dearer than its component's
     cheapest by more than ``U − L`` can never be part of an optimum; its cost is capped at
     ``2 (U − L)`` above that cheapest (which keeps it out of every optimum and makes every
-    cost a lower bound of the true one, so bounds stay certified). The costs are then
-    scaled by the power of two that brings ``max(|L|, |U|)``, the size of the costs an
-    optimum can have, into [1, 2^40]; a grade priced out of reach does not set the scale.
-    ``None`` when neither changes anything.
+    cost a lower bound of the true one, so bounds stay certified). Where the cheapest total
+    dwarfs the spread of the costs, each component's cheapest cost is taken off (a constant
+    per component, the same optima), so that ``L`` becomes 0. The costs are then scaled by
+    the power of two that brings ``max(|L|, |U|)``, the size of the costs an optimum can
+    have, into [1, 2^40]; a grade priced out of reach does not set the scale. ``None`` when
+    none of this changes anything.
     """
     high = float(problem.cost(first))
-    caps = [float(np.min(c)) + 2.0 * (high - low) for c in problem.costs]
-    capped = tuple(np.minimum(c, cap) for c, cap in zip(problem.costs, caps))
+    floors = [float(np.min(c)) for c in problem.costs]
+    capped = tuple(np.minimum(c, floor + 2.0 * (high - low)) for c, floor in zip(problem.costs, floors))
+    shift = 0.0
+    if _offsets_dominate(problem, low):
+        capped = tuple(c - floor for c, floor in zip(capped, floors))
+        shift, high, low = low, high - low, 0.0
     size = max(abs(low), abs(high))
     exponent = math.frexp(size)[1]  # size = m·2^exponent, 0.5 ≤ m < 1
     exponent = 1 - exponent if size < 1.0 else min(0, _COST_CEILING_EXPONENT - exponent)
     if exponent == 0 and all(np.array_equal(a, b) for a, b in zip(capped, problem.costs)):
         return None
-    return dataclasses.replace(problem, costs=tuple(np.ldexp(c, exponent) for c in capped)), exponent
+    costs = tuple(np.ldexp(c, exponent) for c in capped)
+    return dataclasses.replace(problem, costs=costs), _Units(exponent, shift)
 
 
-def _restored(result: AllocationResult, problem: AllocationProblem, exponent: int) -> AllocationResult:
+def _restored(result: AllocationResult, problem: AllocationProblem, units: _Units) -> AllocationResult:
     """A result of the normalised problem in ``problem``'s costs (recomputed, not rescaled:
     a scaled cost may have left the floating-point range)."""
     cost = float(problem.cost(problem.indices_of(result.grades)))
-    bound = min(cost, math.ldexp(result.lower_bound, -exponent))
+    bound = min(cost, units.total(result.lower_bound))
     if result.optimal:
         return dataclasses.replace(result, cost=cost, lower_bound=cost, gap=0.0)
     gap = (cost - bound) / max(abs(cost), 1e-300) if math.isfinite(bound) else result.gap
     return dataclasses.replace(result, cost=cost, lower_bound=bound, gap=gap)
 
 
-def _unscaled_progress(progress: Callable[[dict], None] | None, exponent: int) -> Callable[[dict], None] | None:
+def _unscaled_progress(progress: Callable[[dict], None] | None, units: _Units) -> Callable[[dict], None] | None:
     if progress is None:
         return None
     keys = ("lower_bound", "upper_bound")
-    return lambda state: progress({**state, **{k: math.ldexp(state[k], -exponent) for k in keys if k in state}})
+    return lambda state: progress({**state, **{k: units.total(state[k]) for k in keys if k in state}})
 
 
 KNOWN_OPTIMUM = "none (no assignment is cheaper)"
@@ -508,7 +537,11 @@ def solve(
     that no optimum can use are priced down to just out of reach and the costs scaled by
     the power of two that brings those an optimum can have into [1, 2^40], so that the
     solvers' absolute tolerances stay small beside them and no cost reaches HiGHS's
-    infinity (1e20); the result's cost is recomputed in the problem's own units.
+    infinity (1e20); where the cheapest total exceeds 2^10 times the spread of the costs
+    (a large fixed cost per component), costs are measured from each component's cheapest
+    grade first, because the closing margins are relative to the total. The result's cost
+    is recomputed in the problem's own units. Proven optimal holds to those margins (the tangent
+    search closes a box whose bound is within 1e-9 of the incumbent's cost), not to the last bit.
 
     Returns
     -------
@@ -544,7 +577,7 @@ def solve(
     if problem.meets_target(cheapest):
         return known_optimum(problem, cheapest, started)
     low = float(problem.cost(cheapest))
-    if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
+    if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT or _offsets_dominate(problem, low):
         first = search._repair(problem, cheapest)
         if float(problem.cost(first)) <= low:
             return known_optimum(problem, first, started)

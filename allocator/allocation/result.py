@@ -24,7 +24,8 @@ class AllocationResult:
     probabilities
         ``P(‖e‖ ≤ r)`` per constraint name.
     optimal
-        Whether the assignment is proven least-cost among all that meet the target.
+        Whether the assignment is proven least-cost among all that meet the target, to the
+        searches' relative margins (a bound within 1e-9 of the cost closes a box).
     iterations
         Master (MILP) solves for the exact method (0 for the lattice search, which has no
         master); assignments evaluated for brute force.
