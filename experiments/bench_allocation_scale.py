@@ -225,6 +225,10 @@ def _span(values: list[float]) -> str:
     return lo if lo == hi else f"{lo}–{hi}"
 
 
+def _solves(row: dict[str, Any]) -> str:
+    return f"{row['median_solves']:g}" if row["median_solves"] else "–"
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's allocation performance text, every number from ``record``."""
     paper, robust, pareto = record["paper"], record["robust"], record["pareto"]
@@ -257,26 +261,35 @@ def readme_block(record: dict[str, Any]) -> str:
         f"`random_problem`, monotone costs, 6–8 grades per component; time limit {limit:g} s per instance; "
         f"after: `solve`'s default, before: the lattice search alone ({b_limit:g} s), same seeds; "
         f"{workers} processes: the default with `workers={workers}` where it takes the tangent search "
-        f"(both cores; load average {_span(par_loads) if par_loads else '–'} before those runs):"
+        f"(both cores; load average {_span(par_loads) if par_loads else '–'} before those runs). Boxes, LP "
+        "solves (the tangent search's; the lattice search counts none) and cut rows are medians:"
     )
     lines = textwrap.wrap(prose, width=90) + [""] + textwrap.wrap(table_note, width=90) + [
         "",
-        "| components | constraints | after: search | median s | max s | proven | boxes | worst gap | "
-        f"{workers} processes: median s | max s | proven | worst gap | "
-        "before: median s | before: proven | before: worst gap |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| components | constraints | after: search | median s | max s | proven | boxes | LP solves | cuts | "
+        "worst gap |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, row in after.items():
         n_comp, m = key.split("x")
-        old = before.get(key)
-        old_text = (f"{old['median_s']:.2f} | {old['proven']}/{old['seeds']} | {_gap(old['worst_gap'])}"
-                    if old else "– | – | –")
-        par = parallel.get(key)
-        par_text = (f"{par['median_s']:.2f} | {par['max_s']:.2f} | {par['proven']}/{par['seeds']} | "
-                    f"{_gap(par['worst_gap'])}" if par else "– | – | – | –")
         lines.append(f"| {n_comp} | {m} | {_SEARCH_SHORT[row['solver']]} | {row['median_s']:.2f} | {row['max_s']:.2f} | "
-                     f"{row['proven']}/{row['seeds']} | "
-                     f"{row['median_nodes']:g} | {_gap(row['worst_gap'])} | {par_text} | {old_text} |")
+                     f"{row['proven']}/{row['seeds']} | {row['median_nodes']:g} | {_solves(row)} | "
+                     f"{row['median_cuts']:g} | {_gap(row['worst_gap'])} |")
+    lines += [
+        "",
+        f"The same instances with {workers} processes, and before:",
+        "",
+        f"| components | constraints | {workers} processes: median s | max s | proven | worst gap | "
+        "before: median s | max s | proven | worst gap |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in after:
+        n_comp, m = key.split("x")
+        cells = []
+        for side in (parallel.get(key), before.get(key)):
+            cells.append(f"{side['median_s']:.2f} | {side['max_s']:.2f} | {side['proven']}/{side['seeds']} | "
+                         f"{_gap(side['worst_gap'])}" if side else "– | – | – | –")
+        lines.append(f"| {n_comp} | {m} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 

@@ -24,7 +24,6 @@ from allocator.errors import InfeasibleError, SolverError
 from allocator.prob import ball_probability, necessary_variance_bound, sufficient_variance_bound
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "experiments" / "results" / "bench_allocation_scale.json"
 
 pytestmark = pytest.mark.skipif(not search.available(), reason="highspy is not installed")
 
