@@ -64,6 +64,24 @@ def test_best_probability_within_budget_equals_enumeration(unit: float) -> None:
             assert json.loads(json.dumps(best.to_dict()))["budget"] == budget
 
 
+def test_a_fixed_cost_per_component_neither_stretches_nor_narrows_the_budget() -> None:
+    # 1e12 on each component: a fit within 1e-12 of the total (3 cost units) had let an
+    # assignment 0.74 over the budget through. The premiums are exact (integers and halves).
+    checked = 0
+    for seed in range(330, 345):
+        base = random_problem(seed, n_components=3, n_grades=(2, 4), n_constraints=1)
+        base = dataclasses.replace(base, costs=tuple(np.round(2.0 * c) / 2.0 for c in base.costs))
+        fixed = dataclasses.replace(base, costs=tuple(c + 1e12 * (j + 1) for j, c in enumerate(base.costs)))
+        cost, pmin = _enumerate(base)
+        for q in (0.2, 0.5, 0.8):
+            budget = float(np.quantile(cost, q))
+            best = best_probability_within_budget(fixed, budget + 6e12)
+            assert best.result.cost <= budget + 6e12, f"seed {seed}"
+            assert best.probability == pytest.approx(pmin[cost <= budget].max(), abs=1e-12), f"seed {seed}"
+            checked += 1
+    assert checked >= 30
+
+
 def test_budget_search_where_the_loosest_probability_is_below_1e_300() -> None:
     # Three axes at variance 1e200 when loose: P(loosest) ≈ 2.7e-301, below the 1e-300 the
     # first solve's target used to be raised to, which made the cheapest assignment

@@ -205,6 +205,58 @@ def test_a_large_cost_per_component_does_not_hide_the_premiums(method: str) -> N
     assert checked >= 30
 
 
+def _with_credit(problem: AllocationProblem, credit: float) -> AllocationProblem:
+    """Component 0 gets one more, looser grade that never passes (variance ×1e8), costing ``credit``."""
+    grades, var, costs = list(problem.grades), list(problem.variances), list(problem.costs)
+    grades[0] = grades[0] + (grades[0][-1] + 1,)
+    var[0] = np.vstack([var[0], var[0][-1:] * 1e8 + 1e-6 * (var[0][-1:] > 0)])
+    costs[0] = np.append(costs[0], credit)
+    return dataclasses.replace(problem, grades=tuple(grades), variances=tuple(var), costs=tuple(costs))
+
+
+@pytest.mark.parametrize("method", ("auto", "highspy", "lattice", "tangent"))
+def test_fixed_costs_credits_and_priced_grades_together_keep_the_optimum(method: str) -> None:
+    # A fixed cost beside a grade priced out of reach (whose spread hid the fixed cost);
+    # premiums of 1e-10 beside 1e12 on one component (below the rounding of the totals); a
+    # credit of -1e12 on a grade that never passes (which makes every passing assignment's
+    # cost above the cheapest grades large). Each keeps the optimum of its premiums (costs
+    # less each component's cheapest, exact in floats), brute force's too.
+    checked = 0
+    # (The credit's grade never passes: the optima are the problem's own.)
+    for seed, problem, plain, _ in _small_with_optima(30, 20_000):
+        variants = [_with_offsets(_with_priced_grade(problem, 1e15), 1e12),
+                    dataclasses.replace(problem, costs=tuple(
+                        c * 1e-10 + (1e12 if j == 0 else 0.0) for j, c in enumerate(problem.costs)))]
+        credited = _with_credit(problem, -1e12)
+        if not credited.meets_target(credited.loosest()):
+            variants.append(credited)
+        for k, variant in enumerate(variants):
+            optima = plain if k == 2 else all_optima(
+                dataclasses.replace(variant, costs=tuple(c - c.min() for c in variant.costs)))
+            for res in (brute_force(variant), _solve(variant, method=method)):
+                assert res.optimal and res.grades in optima, f"seed {seed}, variant {k}, {res.solver}"
+            checked += 1
+    assert checked >= 60
+
+
+def test_time_limited_bounds_stay_below_the_optimum_under_a_fixed_cost(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The bound of costs measured from the cheapest grades, mapped back by adding the
+    # fixed costs, may not round above the optimum's own cost.
+    monkeypatch.setattr(branching, "_REPORT_EVERY", 0.0)
+    monkeypatch.setattr(lattice, "_REPORT_EVERY", 0.0)
+    checked = 0
+    for seed, problem, optima, least in _small_with_optima(60, 20_000):
+        shifted = _with_offsets(problem, 1e12)
+        optimum = float(shifted.cost(shifted.indices_of(optima[0])))
+        for method in ("highspy", "lattice", "tangent"):
+            seen: list[dict] = []
+            res = _solve(shifted, method=method, time_limit=0.001, progress=seen.append)
+            assert res.lower_bound <= optimum <= res.cost, f"seed {seed}, {method}"
+            assert all(s["lower_bound"] <= optimum for s in seen if "lower_bound" in s), f"seed {seed}, {method}"
+            checked += 1
+    assert checked >= 60
+
+
 def test_brute_force_ties_follow_the_costs_compared() -> None:
     # Costs 0.4 apart are no tie however dear a grade that is never chosen.
     base = AllocationProblem(

@@ -31,31 +31,35 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
 
 def _evaluate(problem: AllocationProblem, idx: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Costs ``(b,)``, the same above the cheapest grades ``(b,)``, the tie tolerances of
-    the latter ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
+    """Costs ``(b,)``, the costs above the cheapest grades that order them ``(b,)``, the
+    latter's tie tolerances ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
     var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
     cost = np.zeros(idx.shape[0])
-    extra = np.zeros(idx.shape[0])
+    size = np.zeros(idx.shape[0])
     for j in range(problem.n_components):
         var += problem.variances[j][idx[:, j]]
         cost += problem.costs[j][idx[:, j]]
-        extra += (problem.costs[j] - problem.costs[j].min())[idx[:, j]]
+        size += np.abs(problem.costs[j][idx[:, j]])
     jac = problem.jacobians
     cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
     p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
-    # Assignments are compared by their cost above the cheapest grades, a sum of
-    # non-negative terms: a fixed cost per component (1e12 beside premiums of 1) then
-    # drops out instead of setting the rounding. Costs that differ only by summation
-    # rounding are the same cost; the rounding follows the size of the costs summed, not 1,
-    # so that costs in any unit keep their order.
-    return cost, extra, 1e-12 * extra, p
+    # Assignments are ordered by their cost above the cheapest grades, a sum of
+    # non-negative terms each rounded relative to itself: a fixed cost per component (1e12
+    # beside premiums of 1e-10) drops out instead of swallowing the premiums. Costs equal to
+    # within 1e-12 are one cost, relative to the smaller of that excess and the costs summed
+    # (a fixed cost must not make premiums ties, nor a credit on a grade that never passes
+    # make every passing excess large), and so are costs within the excess's own rounding.
+    excess = problem.excess(idx)
+    return cost, excess, 1e-12 * np.minimum(size, excess) + problem.summation_error(excess), p
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     """Every feasible assignment whose cost equals the least feasible cost.
 
-    Costs whose excesses over the cheapest grades are within ``1e-12`` of each other
-    (relative) count as equal. Empty when no assignment meets the target.
+    Assignments are compared by their cost above the cheapest grades; costs within
+    ``1e-12`` of the least count as equal, relative to the smaller of that excess and the
+    costs summed (and within the excess's rounding). Empty when no assignment meets the
+    target.
     """
     best, best_tie = np.inf, 0.0
     found: list[tuple[float, float, np.ndarray]] = []
@@ -75,8 +79,8 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
 def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """The least-cost assignment meeting the target, by trying every assignment.
 
-    Assignments are compared by their cost above the cheapest grades, ``Σ_j (c_j − min c_j)``;
-    ties (excesses equal to within a relative ``1e-12``) are broken explicitly: the highest smallest-probability wins, then the lexicographically
+    Ties (costs equal to within ``1e-12``, relative as in :func:`all_optima`) are broken
+    explicitly: the highest smallest-probability wins, then the lexicographically
     first grade indices. Other optima may exist; ``all_optima`` lists them.
 
     Returns

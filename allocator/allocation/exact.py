@@ -383,26 +383,34 @@ _ENUMERATE_BELOW = 10_000
 # closing margin's floor, 1e-9), which with costs summing to 1e-9 let them claim optima up
 # to 3.3 times the least cost, and HiGHS takes a cost of 1e20 for infinite.
 _COST_CEILING_EXPONENT = 40
-# Costs are measured from each component's cheapest grade where the cheapest total exceeds
-# this many times the costs' spread Σ_j (max_g c_jg − min_g c_jg): the closing margins are
-# relative to the total, and with 1e8 on every component and premiums of ~10 the tangent
-# search had closed boxes 0.25–0.48 short of the least cost.
+# Costs are also normalised where the cheapest total is at least 2^20, or exceeds 2^10 times
+# the costs' spread Σ_j (max_g c_jg − min_g c_jg): the closing margins are relative to the
+# total, and with 1e8 on every component and premiums of ~10 the tangent search had closed
+# boxes 0.49 short of the least cost. (The spread alone misses a fixed cost beside a grade
+# priced out of reach, which makes the spread large.)
 _OFFSET_RATIO = 2.0**10
+_LARGE_TOTAL = 2.0**20
 
 
 @dataclass(frozen=True)
 class _Units:
-    """How the costs the solvers see map back to the problem's: ``c = c' · 2^-exponent + shift``
-    for a total (``shift`` is the sum of the per-component cheapest costs taken off, or 0)."""
+    """How the totals the solvers see map back to the problem's: ``c = c' · 2^-exponent + shift``,
+    ``shift`` the sum of the per-component cheapest costs taken off, less ``slack``: the
+    rounding of that addition and of the problem's own sums, so that a bound stays below the
+    float cost of every optimum."""
 
     exponent: int
     shift: float
+    slack: float
 
-    def total(self, value: float) -> float:
-        return math.ldexp(value, -self.exponent) + self.shift
+    def total(self, value: float, lower: bool = True) -> float:
+        """A total in the problem's units; ``lower`` takes the slack off (for a bound)."""
+        return math.ldexp(value, -self.exponent) + self.shift - (self.slack if lower else 0.0)
 
 
-def _offsets_dominate(problem: AllocationProblem, low: float) -> bool:
+def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
+    if low < 1.0 or abs(low) >= _LARGE_TOTAL or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
+        return True
     spread = sum(float(np.max(c) - np.min(c)) for c in problem.costs)
     return abs(low) > _OFFSET_RATIO * spread
 
@@ -411,30 +419,38 @@ def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tu
     """The problem with the costs the solvers see, and how their totals map back.
 
     ``low`` is ``L = Σ_j min_g c_jg`` and ``first`` a passing assignment dearer than that,
-    so that every optimum costs between ``L`` and its cost ``U``. A grade dearer than its component's
-    cheapest by more than ``U − L`` can never be part of an optimum; its cost is capped at
-    ``2 (U − L)`` above that cheapest (which keeps it out of every optimum and makes every
-    cost a lower bound of the true one, so bounds stay certified). Where the cheapest total
-    dwarfs the spread of the costs, each component's cheapest cost is taken off (a constant
-    per component, the same optima), so that ``L`` becomes 0. The costs are then scaled by
-    the power of two that brings ``max(|L|, |U|)``, the size of the costs an optimum can
-    have, into [1, 2^40]; a grade priced out of reach does not set the scale. ``None`` when
-    none of this changes anything.
+    so that every optimum costs between ``L`` and its cost ``U``, at most its excess
+    ``U − L`` (:meth:`AllocationProblem.excess`) above the cheapest grades. A grade dearer
+    than its component's cheapest by more than ``U − L`` can never be part of an optimum;
+    its cost is capped at ``2 (U − L)`` above that cheapest (which keeps it out of every
+    optimum and makes every cost a lower bound of the true one, so bounds stay certified).
+    Where ``|L|`` exceeds 2^10 times ``U − L`` (a large fixed cost per component) costs are
+    measured from each component's cheapest grade: a constant per component, the same
+    optima, and tolerances relative to the premiums instead of the fixed cost. The costs
+    are then scaled by the power of two that brings the size of the totals an optimum can
+    have (``max(|L|, |U|)``, or ``U − L`` when measured from the cheapest grades) into
+    [1, 2^40]; a grade priced out of reach does not set the scale. ``None`` when none of
+    this changes anything.
     """
-    high = float(problem.cost(first))
+    room = float(problem.excess(first))
     floors = [float(np.min(c)) for c in problem.costs]
-    capped = tuple(np.minimum(c, floor + 2.0 * (high - low)) for c, floor in zip(problem.costs, floors))
-    shift = 0.0
-    if _offsets_dominate(problem, low):
-        capped = tuple(c - floor for c, floor in zip(capped, floors))
-        shift, high, low = low, high - low, 0.0
-    size = max(abs(low), abs(high))
+    shifted = abs(low) > _OFFSET_RATIO * room
+    if shifted:
+        capped = tuple(np.minimum(c - floor, 2.0 * room) for c, floor in zip(problem.costs, floors))
+    else:
+        capped = tuple(np.minimum(c, floor + 2.0 * room) for c, floor in zip(problem.costs, floors))
+    size = room if shifted else max(abs(low), abs(low + room))
     exponent = math.frexp(size)[1]  # size = m·2^exponent, 0.5 ≤ m < 1
     exponent = 1 - exponent if size < 1.0 else min(0, _COST_CEILING_EXPONENT - exponent)
-    if exponent == 0 and all(np.array_equal(a, b) for a, b in zip(capped, problem.costs)):
+    if not shifted and exponent == 0 and all(np.array_equal(a, b) for a, b in zip(capped, problem.costs)):
         return None
     costs = tuple(np.ldexp(c, exponent) for c in capped)
-    return dataclasses.replace(problem, costs=costs), _Units(exponent, shift)
+    if not shifted:
+        return dataclasses.replace(problem, costs=costs), _Units(exponent, 0.0, 0.0)
+    # |c| summed over an optimum's grades is at most Σ|floor| + (U − L).
+    magnitude = sum(abs(f) for f in floors) + room
+    slack = problem.summation_error(magnitude) + math.ulp(magnitude)
+    return dataclasses.replace(problem, costs=costs), _Units(exponent, low, slack)
 
 
 def _restored(result: AllocationResult, problem: AllocationProblem, units: _Units) -> AllocationResult:
@@ -451,8 +467,8 @@ def _restored(result: AllocationResult, problem: AllocationProblem, units: _Unit
 def _unscaled_progress(progress: Callable[[dict], None] | None, units: _Units) -> Callable[[dict], None] | None:
     if progress is None:
         return None
-    keys = ("lower_bound", "upper_bound")
-    return lambda state: progress({**state, **{k: units.total(state[k]) for k in keys if k in state}})
+    keys = {"lower_bound": True, "upper_bound": False}
+    return lambda state: progress({**state, **{k: units.total(state[k], low) for k, low in keys.items() if k in state}})
 
 
 KNOWN_OPTIMUM = "none (no assignment is cheaper)"
@@ -533,15 +549,16 @@ def solve(
         at the time limit. The other searches run in this process.
 
     When the cheapest grades pass they are returned without a search. Costs in any unit:
-    where the cheapest grades' total is below 1 or some costs exceed 2^40 in all, grades
-    that no optimum can use are priced down to just out of reach and the costs scaled by
-    the power of two that brings those an optimum can have into [1, 2^40], so that the
-    solvers' absolute tolerances stay small beside them and no cost reaches HiGHS's
-    infinity (1e20); where the cheapest total exceeds 2^10 times the spread of the costs
-    (a large fixed cost per component), costs are measured from each component's cheapest
-    grade first, because the closing margins are relative to the total. The result's cost
-    is recomputed in the problem's own units. Proven optimal holds to those margins (the tangent
-    search closes a box whose bound is within 1e-9 of the incumbent's cost), not to the last bit.
+    where the cheapest grades' total is below 1 or at least 2^20, or some costs exceed 2^40
+    in all, or the total exceeds 2^10 times the spread of the costs (a large fixed cost per
+    component), costs are measured from each component's cheapest grade, grades that no
+    optimum can use are priced down to just out of reach and the costs scaled by the power
+    of two that brings the premiums an optimum can have into [1, 2^40], so that the
+    solvers' tolerances, absolute near zero and relative to the total, stay small beside the
+    premiums and no cost reaches HiGHS's infinity (1e20). The result's cost is recomputed
+    in the problem's own units. Proven optimal holds to the searches' relative margins (the
+    tangent search closes a box whose bound is within 1e-9 of the incumbent's), not to the
+    last bit.
 
     Returns
     -------
@@ -577,9 +594,9 @@ def solve(
     if problem.meets_target(cheapest):
         return known_optimum(problem, cheapest, started)
     low = float(problem.cost(cheapest))
-    if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT or _offsets_dominate(problem, low):
+    if _needs_normalising(problem, low):
         first = search._repair(problem, cheapest)
-        if float(problem.cost(first)) <= low:
+        if float(problem.excess(first)) <= 0.0:
             return known_optimum(problem, first, started)
         normalised = _normalised(problem, low, first)
         if normalised is not None:

@@ -217,10 +217,11 @@ def best_probability_within_budget(
     if not (isinstance(budget, (int, float, np.floating)) and math.isfinite(budget)):
         raise AllocatorError(f"budget {budget!r}; allowed: a finite cost")
     budget = float(budget)
-    # Summation rounding follows the size of the costs summed, not 1 (costs in any unit).
+    # Within the summation's rounding, which follows the size of the costs summed, not 1
+    # (costs in any unit); a relative 1e-12 of that size let 0.74 over a budget of 3e12 pass.
     def fits(res: AllocationResult) -> bool:
         held = sum(abs(float(c[k])) for c, k in zip(problem.costs, problem.indices_of(res.grades)))
-        return res.cost <= budget + 1e-12 * max(abs(budget), held)
+        return res.cost <= budget + problem.summation_error(max(abs(budget), held))
     persistent = str(solver).upper() == "HIGHS" and search.available()
     pool: object = search.SearchPool() if persistent else CutPool()
     solves = 0

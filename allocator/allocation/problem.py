@@ -331,6 +331,24 @@ class AllocationProblem:
             total += c[batch[:, j]]
         return float(total[0]) if idx.ndim == 1 else total
 
+    def excess(self, indices: np.ndarray) -> np.ndarray | float:
+        """Cost above the cheapest grades, ``Σ_j (c_jg − min_g c_jg)``, of one assignment or a batch.
+
+        A sum of non-negative terms, each rounded relative to itself: a large fixed cost per
+        component drops out instead of setting the rounding, as it does in :meth:`cost`.
+        """
+        idx = np.asarray(indices, dtype=np.int64)
+        batch = np.atleast_2d(idx)
+        total = np.zeros(batch.shape[0])
+        for j, c in enumerate(self.costs):
+            total += (c - c.min())[batch[:, j]]
+        return float(total[0]) if idx.ndim == 1 else total
+
+    def summation_error(self, size: float | np.ndarray) -> float | np.ndarray:
+        """A bound on the rounding of :meth:`cost` (or :meth:`excess`) where the terms'
+        magnitudes sum to ``size``: a sum of ``J`` terms is off by less than ``(J − 1)·ε/2·size``."""
+        return self.n_components * float(np.finfo(float).eps) * size
+
     def covariances(self, indices: np.ndarray) -> np.ndarray:
         """Covariances ``(m, 3, 3)`` of one assignment, or ``(b, m, 3, 3)`` of a batch."""
         idx = np.asarray(indices, dtype=np.int64)
