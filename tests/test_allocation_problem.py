@@ -105,6 +105,8 @@ def test_with_target_keeps_everything_else() -> None:
         ({"grades": ((3, 4, 4), (6, 7))}, "grades[x]"),
         ({"grades": ((3, 4, 5.5), (6, 7))}, "grades[x]"),
         ({"costs": (np.array([5.0, 3.0]), np.array([4.0, 2.0]))}, "costs[x]"),
+        # Sums, and the costs above a component's cheapest grade, would overflow.
+        ({"costs": (np.array([1e308, -1e308, 0.0]), np.array([4.0, 2.0]))}, "costs"),
         ({"jacobians": np.zeros((2, 3, 5))}, "jacobians"),
         ({"fixed_variance": np.array([0, 0, 0, -1.0])}, "fixed_variance"),
         ({"components": ("x", "x")}, "components"),

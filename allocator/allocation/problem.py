@@ -183,6 +183,12 @@ class AllocationProblem:
             costs.append(cost)
         set_(self, "variances", tuple(variances))
         set_(self, "costs", tuple(costs))
+        # Totals, and the costs above each component's cheapest grade, must be floats.
+        with np.errstate(over="ignore"):
+            reach = 2.0 * float(sum(np.max(np.abs(c)) for c in costs))
+        if not math.isfinite(reach):
+            raise _fail("costs", "totals beyond the floating-point range",
+                        "costs whose magnitudes, summed over the components, stay below 8.9e307")
 
         fixed = _as_float_array(self.fixed_variance, "fixed_variance", (n,))
         if np.any(fixed < 0):
