@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from allocator.allocation import branching, hull, lattice, search
-from allocator.allocation.bruteforce import all_optima, brute_force
+from allocator.allocation.bruteforce import all_optima, brute_force, enumerate_assignments
 from allocator.allocation.exact import CutPool, solve
 from allocator.allocation.problem import AllocationProblem
 from allocator.allocation.synthetic import random_problem
@@ -218,8 +218,8 @@ def _with_credit(problem: AllocationProblem, credit: float) -> AllocationProblem
 def test_fixed_costs_credits_and_priced_grades_together_keep_the_optimum(method: str) -> None:
     # A fixed cost beside a grade priced out of reach (whose spread hid the fixed cost);
     # premiums of 1e-10 beside 1e12 on one component (below the rounding of the totals); a
-    # credit of -1e12 on a grade that never passes (which makes every passing assignment's
-    # cost above the cheapest grades large). Each keeps the optimum of its premiums (costs
+    # credit of -1e12 or -1e20 on a grade that never passes (which makes every passing
+    # assignment's cost above the cheapest grades large, or swallows premiums of 1e-10). Each keeps the optimum of its premiums (costs
     # less each component's cheapest, exact in floats), brute force's too.
     checked = 0
     # (The credit's grade never passes: the optima are the problem's own.)
@@ -227,16 +227,29 @@ def test_fixed_costs_credits_and_priced_grades_together_keep_the_optimum(method:
         variants = [_with_offsets(_with_priced_grade(problem, 1e15), 1e12),
                     dataclasses.replace(problem, costs=tuple(
                         c * 1e-10 + (1e12 if j == 0 else 0.0) for j, c in enumerate(problem.costs)))]
-        credited = _with_credit(problem, -1e12)
-        if not credited.meets_target(credited.loosest()):
-            variants.append(credited)
+        credited = [_with_credit(problem, -1e12), _with_credit(problem, -1e20),
+                    _with_credit(_costs_times(problem, 1e-10), -1e12)]
+        if not credited[0].meets_target(credited[0].loosest()):
+            variants += credited
         for k, variant in enumerate(variants):
-            optima = plain if k == 2 else all_optima(
+            optima = plain if k >= 2 else all_optima(
                 dataclasses.replace(variant, costs=tuple(c - c.min() for c in variant.costs)))
             for res in (brute_force(variant), _solve(variant, method=method)):
                 assert res.optimal and res.grades in optima, f"seed {seed}, variant {k}, {res.solver}"
             checked += 1
-    assert checked >= 60
+    assert checked >= 100
+
+
+def test_usable_floors_are_the_least_costs_passing_assignments_use() -> None:
+    checked = 0
+    for seed, problem, _, _ in _small_with_optima(30, 20_000):
+        problem = _with_credit(problem, -1e12)
+        idx = np.concatenate(list(enumerate_assignments(problem)))
+        passing = idx[problem.meets_target(idx)]
+        least = [float(problem.costs[j][passing[:, j]].min()) for j in range(problem.n_components)]
+        assert problem.usable_floors().tolist() == least, f"seed {seed}"
+        checked += 1
+    assert checked >= 15
 
 
 def test_time_limited_bounds_stay_below_the_optimum_under_a_fixed_cost(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -29,7 +29,7 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
         yield np.stack(np.unravel_index(flat, sizes), axis=1).astype(np.int64)
 
 
-def _evaluate(problem: AllocationProblem, idx: np.ndarray
+def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Costs ``(b,)``, the costs above the cheapest grades that order them ``(b,)``, the
     latter's tie tolerances ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
@@ -43,14 +43,15 @@ def _evaluate(problem: AllocationProblem, idx: np.ndarray
     jac = problem.jacobians
     cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
     p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
-    # Assignments are ordered by their cost above the cheapest grades, a sum of
-    # non-negative terms each rounded relative to itself: a fixed cost per component (1e12
+    # Assignments are ordered by their cost above the cheapest usable grades
+    # (AllocationProblem.usable_floors; a grade below its floor never passes), a sum of
+    # terms each rounded relative to itself: a fixed cost per component (1e12
     # beside premiums of 1e-10) drops out instead of swallowing the premiums. Costs equal to
     # within 1e-12 are one cost, relative to the smaller of that excess and the costs summed
     # (a fixed cost must not make premiums ties, nor a credit on a grade that never passes
     # make every passing excess large), and so are costs within the excess's own rounding.
-    excess = problem.excess(idx)
-    return cost, excess, 1e-12 * np.minimum(size, excess) + problem.summation_error(excess), p
+    excess = problem.excess(idx, floors)
+    return cost, excess, 1e-12 * np.minimum(size, np.abs(excess)) + problem.summation_error(np.abs(excess)), p
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
@@ -63,8 +64,9 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     """
     best, best_tie = np.inf, 0.0
     found: list[tuple[float, float, np.ndarray]] = []
+    floors = problem.usable_floors()
     for idx in enumerate_assignments(problem):
-        _, cost, tie, p = _evaluate(problem, idx)
+        _, cost, tie, p = _evaluate(problem, idx, floors)
         ok = problem.combine(p).min(axis=1) >= problem.target
         if not ok.any():
             continue
@@ -91,8 +93,9 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     """
     start = time.perf_counter()
     best_cost, best_tie, best_p, best_idx, best_probs = np.inf, 0.0, -np.inf, None, None
+    floors = problem.usable_floors()
     for idx in enumerate_assignments(problem):
-        _, cost, tie, p = _evaluate(problem, idx)
+        _, cost, tie, p = _evaluate(problem, idx, floors)
         pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():

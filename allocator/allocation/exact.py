@@ -415,10 +415,12 @@ def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
     return abs(low) > _OFFSET_RATIO * spread
 
 
-def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tuple[AllocationProblem, _Units] | None:
+def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarray
+                ) -> tuple[AllocationProblem, _Units] | None:
     """The problem with the costs the solvers see, and how their totals map back.
 
-    ``low`` is ``L = Σ_j min_g c_jg`` and ``first`` a passing assignment dearer than that,
+    ``floors`` are the least costs of usable grades (:meth:`AllocationProblem.usable_floors`),
+    ``L`` their sum, and ``first`` a passing assignment dearer than that,
     so that every optimum costs between ``L`` and its cost ``U``, at most its excess
     ``U − L`` (:meth:`AllocationProblem.excess`) above the cheapest grades. A grade dearer
     than its component's cheapest by more than ``U − L`` can never be part of an optimum;
@@ -432,13 +434,14 @@ def _normalised(problem: AllocationProblem, low: float, first: np.ndarray) -> tu
     [1, 2^40]; a grade priced out of reach does not set the scale. ``None`` when none of
     this changes anything.
     """
-    room = float(problem.excess(first))
-    floors = [float(np.min(c)) for c in problem.costs]
+    low = float(sum(floors))
+    room = float(problem.excess(first, floors))
     shifted = abs(low) > _OFFSET_RATIO * room
+    # A grade below its floor never passes: raised to the floor, it changes no passing cost.
     if shifted:
-        capped = tuple(np.minimum(c - floor, 2.0 * room) for c, floor in zip(problem.costs, floors))
+        capped = tuple(np.clip(c - floor, 0.0, 2.0 * room) for c, floor in zip(problem.costs, floors))
     else:
-        capped = tuple(np.minimum(c, floor + 2.0 * room) for c, floor in zip(problem.costs, floors))
+        capped = tuple(np.clip(c, floor, floor + 2.0 * room) for c, floor in zip(problem.costs, floors))
     size = room if shifted else max(abs(low), abs(low + room))
     exponent = math.frexp(size)[1]  # size = m·2^exponent, 0.5 ≤ m < 1
     exponent = 1 - exponent if size < 1.0 else min(0, _COST_CEILING_EXPONENT - exponent)
@@ -596,9 +599,10 @@ def solve(
     low = float(problem.cost(cheapest))
     if _needs_normalising(problem, low):
         first = search._repair(problem, cheapest)
-        if float(problem.excess(first)) <= 0.0:
+        floors = problem.usable_floors()
+        if float(problem.excess(first, floors)) <= 0.0:
             return known_optimum(problem, first, started)
-        normalised = _normalised(problem, low, first)
+        normalised = _normalised(problem, floors, first)
         if normalised is not None:
             found = _route(normalised[0], use_highspy, solver=solver, time_limit=time_limit,
                            strengthen=strengthen, method=method, pool=pool,

@@ -337,17 +337,39 @@ class AllocationProblem:
             total += c[batch[:, j]]
         return float(total[0]) if idx.ndim == 1 else total
 
-    def excess(self, indices: np.ndarray) -> np.ndarray | float:
-        """Cost above the cheapest grades, ``Σ_j (c_jg − min_g c_jg)``, of one assignment or a batch.
+    def usable_floors(self) -> np.ndarray:
+        """Per component, the least cost of a grade that some passing assignment can use.
 
-        A sum of non-negative terms, each rounded relative to itself: a large fixed cost per
-        component drops out instead of setting the rounding, as it does in :meth:`cost`.
+        A grade can be used only if it passes with every other component at its tightest
+        grade (P falls as any grade loosens), so a cheap grade that never passes (a credit
+        on a grade too loose for the target) does not set the floor. Where even the
+        tightest grades fail, ``min_g c_jg``.
+        """
+        tight = self.tightest()
+        points = np.repeat(tight[None, :], int(self.offsets[-1]), axis=0)
+        for j in range(self.n_components):
+            points[self.offsets[j]:self.offsets[j + 1], j] = np.arange(self.n_grades[j])
+        ok = np.asarray(self.meets_target(points))
+        floors = np.array([float(np.min(c)) for c in self.costs])
+        for j, c in enumerate(self.costs):
+            usable = ok[self.offsets[j]:self.offsets[j + 1]]
+            if usable.any():
+                floors[j] = float(np.min(c[usable]))
+        return floors
+
+    def excess(self, indices: np.ndarray, floors: np.ndarray | None = None) -> np.ndarray | float:
+        """Cost above the cheapest grades, ``Σ_j (c_jg − floor_j)``, of one assignment or a batch.
+
+        ``floors`` defaults to ``min_g c_jg`` (:meth:`usable_floors` gives tighter ones). A sum
+        of terms each rounded relative to itself: a large fixed cost per component drops out
+        instead of setting the rounding, as it does in :meth:`cost`.
         """
         idx = np.asarray(indices, dtype=np.int64)
         batch = np.atleast_2d(idx)
         total = np.zeros(batch.shape[0])
         for j, c in enumerate(self.costs):
-            total += (c - c.min())[batch[:, j]]
+            floor = c.min() if floors is None else floors[j]
+            total += (c - floor)[batch[:, j]]
         return float(total[0]) if idx.ndim == 1 else total
 
     def summation_error(self, size: float | np.ndarray) -> float | np.ndarray:
