@@ -227,3 +227,26 @@ def test_component_without_cost_model_is_an_error(shoe_last_dict: dict) -> None:
     machine = machine_from_dict(shoe_last_dict)
     with pytest.raises(AllocatorError, match="worm gear.*no cost model"):
         design.scheme_cost(machine, scheme_grades("primary"))
+
+
+def test_a_fixed_cost_per_component_does_not_prove_a_correlated_design(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The correlated route proves its design when the lambda_min bound meets the cost. A
+    # tolerance relative to the total (1e-9 of 5e12) had closed a gap of 282 once 1e12 was
+    # added to every component's cost.
+    import copy
+
+    from allocator.allocation import correlated
+
+    monkeypatch.setattr(correlated, "ENUMERATION_LIMIT", 0)
+    base = parsed_model("shoe_last")
+    base["correlations"] = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": 0.8}]
+    gaps = []
+    for fixed in (0.0, 1e12):
+        data = copy.deepcopy(base)
+        for c in data["components"].values():
+            c["cost"]["a"] = c["cost"]["a"] + fixed
+        result = design.allocate(machine_from_dict(data, source="x.toml"), mc_samples=0,
+                                 with_relaxation=False).allocation
+        assert not result.optimal and "not proven" in result.status, fixed
+        gaps.append(result.cost - result.lower_bound)
+    assert gaps[0] > 100 and gaps[1] == pytest.approx(gaps[0], abs=0.01)

@@ -474,8 +474,10 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
             bound = solve(low, solver=solver, time_limit=time_limit).cost
         except InfeasibleError:
             bound = float("inf")  # cannot happen with a feasible design; kept honest
-    # Relative to the costs compared, not 1: costs in any unit, however small, keep the test.
-    proven = bool(enumerated) or (lower_bound and bound >= cost - 1e-9 * max(abs(cost), abs(bound)))
+    # Within the rounding of the sums compared, not 1e-9 of them: costs in any unit keep the
+    # test, and a fixed cost per component (1e12) must not close a gap of 282.
+    proven = bool(enumerated) or (
+        lower_bound and bound >= cost - 2.0 * raw.summation_error(max(abs(cost), abs(bound))))
     probabilities = dict(zip(raw.constraint_names, map(float, evaluator.probabilities(chosen))))
     return AllocationResult(
         grades=chosen, cost=cost, probability=evaluator.value(chosen), probabilities=probabilities,
