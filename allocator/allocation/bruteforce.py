@@ -30,15 +30,13 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
 
 
 def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Costs ``(b,)``, the costs above the cheapest grades that order them ``(b,)``, the
-    latter's tie tolerances ``(b,)`` and probabilities ``(b, m)`` of a chunk."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The costs above the floors that order a chunk ``(b,)``, their tie tolerances ``(b,)``
+    and the probabilities ``(b, m)``."""
     var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
-    cost = np.zeros(idx.shape[0])
     size = np.zeros(idx.shape[0])
     for j in range(problem.n_components):
         var += problem.variances[j][idx[:, j]]
-        cost += problem.costs[j][idx[:, j]]
         size += np.abs(problem.costs[j][idx[:, j]])
     jac = problem.jacobians
     cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
@@ -51,7 +49,7 @@ def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray
     # (a fixed cost must not make premiums ties, nor a credit on a grade that never passes
     # make every passing excess large), and so are costs within the excess's own rounding.
     excess = problem.excess(idx, floors)
-    return cost, excess, 1e-12 * np.minimum(size, np.abs(excess)) + problem.summation_error(np.abs(excess)), p
+    return excess, 1e-12 * np.minimum(size, np.abs(excess)) + problem.summation_error(np.abs(excess)), p
 
 
 def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
@@ -66,7 +64,7 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     found: list[tuple[float, float, np.ndarray]] = []
     floors = problem.usable_floors()
     for idx in enumerate_assignments(problem):
-        _, cost, tie, p = _evaluate(problem, idx, floors)
+        cost, tie, p = _evaluate(problem, idx, floors)  # cost above the floors
         ok = problem.combine(p).min(axis=1) >= problem.target
         if not ok.any():
             continue
@@ -95,7 +93,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     best_cost, best_tie, best_p, best_idx, best_probs = np.inf, 0.0, -np.inf, None, None
     floors = problem.usable_floors()
     for idx in enumerate_assignments(problem):
-        _, cost, tie, p = _evaluate(problem, idx, floors)
+        cost, tie, p = _evaluate(problem, idx, floors)  # cost above the floors
         pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():

@@ -395,7 +395,7 @@ _LARGE_TOTAL = 2.0**20
 @dataclass(frozen=True)
 class _Units:
     """How the totals the solvers see map back to the problem's: ``c = c' · 2^-exponent + shift``,
-    ``shift`` the sum of the per-component cheapest costs taken off, less ``slack``: the
+    ``shift`` the sum of the per-component floors taken off (or 0), less ``slack``: the
     rounding of that addition and of the problem's own sums, so that a bound stays below the
     float cost of every optimum."""
 
@@ -554,8 +554,9 @@ def solve(
     When the cheapest grades pass they are returned without a search. Costs in any unit:
     where the cheapest grades' total is below 1 or at least 2^20, or some costs exceed 2^40
     in all, or the total exceeds 2^10 times the spread of the costs (a large fixed cost per
-    component), costs are measured from each component's cheapest grade, grades that no
-    optimum can use are priced down to just out of reach and the costs scaled by the power
+    component), grades that no optimum can use are priced down to just out of reach, costs
+    are measured from each component's cheapest usable grade where fixed costs dwarf the
+    premiums, and the costs are scaled by the power
     of two that brings the premiums an optimum can have into [1, 2^40], so that the
     solvers' tolerances, absolute near zero and relative to the total, stay small beside the
     premiums and no cost reaches HiGHS's infinity (1e20). The result's cost is recomputed
