@@ -240,6 +240,34 @@ def test_fixed_costs_credits_and_priced_grades_together_keep_the_optimum(method:
     assert checked >= 100
 
 
+def _cancelling(problem: AllocationProblem, fixed: float, unit: float = 1.0) -> AllocationProblem:
+    """Costs times ``unit`` plus ``+fixed`` and ``-fixed`` on alternate components (an odd one out gets 0)."""
+    signs = [(-1.0) ** j for j in range(problem.n_components)]
+    if len(signs) % 2:
+        signs[-1] = 0.0
+    return dataclasses.replace(problem, costs=tuple(c * unit + s * fixed for c, s in zip(problem.costs, signs)))
+
+
+@pytest.mark.parametrize("method", ("auto", "highspy", "lattice", "tangent", "cvxpy"))
+def test_fixed_costs_that_cancel_or_sit_below_the_totals_keep_the_optimum(method: str) -> None:
+    # Fixed costs of +1e15 and -1e15 cancel in the cheapest total but not in the solvers'
+    # coefficients (HiGHS returned 20.0 for 14.5); 1e4 per component beside premiums of
+    # 1e-5 and a grade priced 1e3 hid below 2^20 and inside the spread (the tangent search
+    # claimed optima 3.75e-5 dear). Each keeps the optimum of its premiums.
+    checked = 0
+    for seed, problem, _, _ in _small_with_optima(60, 20_000):
+        half = dataclasses.replace(problem, costs=tuple(np.round(2.0 * c) / 2.0 for c in problem.costs))
+        variants = [_cancelling(half, 1e15), _cancelling(problem, 1e12, 1e-3),
+                    _with_offsets(_with_priced_grade(problem, 1e3, 1e-5), 1e4)]
+        for k, variant in enumerate(variants):
+            optima = all_optima(dataclasses.replace(variant, costs=tuple(c - c.min() for c in variant.costs)))
+            res = _solve(variant, method=method)
+            assert res.optimal and res.grades in optima, f"seed {seed}, variant {k}, {res.solver}"
+            assert res.lower_bound <= res.cost
+            checked += 1
+    assert checked >= 100
+
+
 def test_usable_floors_are_the_least_costs_passing_assignments_use() -> None:
     checked = 0
     for seed, problem, _, _ in _small_with_optima(30, 20_000):

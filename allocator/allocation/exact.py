@@ -383,12 +383,18 @@ _ENUMERATE_BELOW = 10_000
 # closing margin's floor, 1e-9), which with costs summing to 1e-9 let them claim optima up
 # to 3.3 times the least cost, and HiGHS takes a cost of 1e20 for infinite.
 _COST_CEILING_EXPONENT = 40
-# Costs are also normalised where the cheapest total is at least 2^20, or exceeds 2^10 times
-# the costs' spread Σ_j (max_g c_jg − min_g c_jg): the closing margins are relative to the
+# Costs are also normalised where the fixed costs Σ_j |min_g c_jg| are at least 2^20, exceed
+# 2^10 times the costs' spread Σ_j (max_g c_jg − min_g c_jg), or exceed 2^16 times the
+# smallest step between two of a component's costs: the closing margins are relative to the
 # total, and with 1e8 on every component and premiums of ~10 the tangent search had closed
-# boxes 0.49 short of the least cost. (The spread alone misses a fixed cost beside a grade
-# priced out of reach, which makes the spread large.)
+# boxes 0.49 short of the least cost. The spread alone misses a fixed cost beside a grade
+# priced out of reach (which makes the spread large: 1e4 per component beside premiums of
+# 1e-5 and one grade at 1e3 had the tangent search claim optima 3.75e-5 dear), hence the
+# step; and the sum of |min_g c_jg|, not |Σ_j min_g c_jg|, since fixed costs of +1e15 and
+# −1e15 cancel in the total but not in the solvers' coefficients. The benchmark problems
+# and the built-in models have fixed costs of at most ~740 steps and stay off this path.
 _OFFSET_RATIO = 2.0**10
+_STEP_RATIO = 2.0**16
 _LARGE_TOTAL = 2.0**20
 
 
@@ -409,10 +415,15 @@ class _Units:
 
 
 def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
-    if low < 1.0 or abs(low) >= _LARGE_TOTAL or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
+    if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
+        return True
+    fixed = sum(abs(float(np.min(c))) for c in problem.costs)
+    if fixed >= _LARGE_TOTAL:
         return True
     spread = sum(float(np.max(c) - np.min(c)) for c in problem.costs)
-    return abs(low) > _OFFSET_RATIO * spread
+    steps = [np.diff(np.unique(c)) for c in problem.costs]
+    step = min((float(np.min(d)) for d in steps if d.size), default=math.inf)
+    return fixed > _OFFSET_RATIO * spread or fixed > _STEP_RATIO * step
 
 
 def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarray
@@ -426,7 +437,7 @@ def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarra
     than its component's cheapest by more than ``U − L`` can never be part of an optimum;
     its cost is capped at ``2 (U − L)`` above that cheapest (which keeps it out of every
     optimum and makes every cost a lower bound of the true one, so bounds stay certified).
-    Where ``|L|`` exceeds 2^10 times ``U − L`` (a large fixed cost per component) costs are
+    Where ``Σ|floor|`` exceeds 2^10 times ``U − L`` (a large fixed cost per component) costs are
     measured from each component's cheapest grade: a constant per component, the same
     optima, and tolerances relative to the premiums instead of the fixed cost. The costs
     are then scaled by the power of two that brings the size of the totals an optimum can
@@ -436,7 +447,9 @@ def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarra
     """
     low = float(sum(floors))
     room = float(problem.excess(first, floors))
-    shifted = abs(low) > _OFFSET_RATIO * room
+    # Σ|floor|, not |L|: floors of +1e15 and −1e15 cancel in L but would reach the solvers.
+    magnitude = sum(abs(f) for f in floors)
+    shifted = magnitude > _OFFSET_RATIO * room
     # A grade below its floor never passes: raised to the floor, it changes no passing cost.
     if shifted:
         capped = tuple(np.clip(c - floor, 0.0, 2.0 * room) for c, floor in zip(problem.costs, floors))
@@ -451,7 +464,7 @@ def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarra
     if not shifted:
         return dataclasses.replace(problem, costs=costs), _Units(exponent, 0.0, 0.0)
     # |c| summed over an optimum's grades is at most Σ|floor| + (U − L).
-    magnitude = sum(abs(f) for f in floors) + room
+    magnitude += room
     slack = problem.summation_error(magnitude) + math.ulp(magnitude)
     return dataclasses.replace(problem, costs=costs), _Units(exponent, low, slack)
 
@@ -552,12 +565,12 @@ def solve(
         at the time limit. The other searches run in this process.
 
     When the cheapest grades pass they are returned without a search. Costs in any unit:
-    where the cheapest grades' total is below 1 or at least 2^20, or some costs exceed 2^40
-    in all, or the total exceeds 2^10 times the spread of the costs (a large fixed cost per
+    where the cheapest grades' total is below 1, or some costs exceed 2^40 in all, or the
+    fixed costs ``Σ_j |min_g c_jg|`` are at least 2^20 or exceed 2^10 times the spread of the
+    costs or 2^16 times the smallest step between two grades' costs (a large fixed cost per
     component), grades that no optimum can use are priced down to just out of reach, costs
     are measured from each component's cheapest usable grade where fixed costs dwarf the
-    premiums, and the costs are scaled by the power
-    of two that brings the premiums an optimum can have into [1, 2^40], so that the
+    premiums, and the costs are scaled by the power of two that brings the premiums an optimum can have into [1, 2^40], so that the
     solvers' tolerances, absolute near zero and relative to the total, stay small beside the
     premiums and no cost reaches HiGHS's infinity (1e20). The result's cost is recomputed
     in the problem's own units. Proven optimal holds to the searches' relative margins (the
