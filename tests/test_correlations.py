@@ -19,7 +19,7 @@ import pytest
 
 from allocator import synthesis
 from allocator.allocation import correlated
-from allocator.allocation.design import allocate, scheme_cost
+from allocator.allocation.design import allocate, component_cost, scheme_cost
 from allocator.cli import main
 from allocator.errors import ModelError
 from allocator.kinematics.errormodel import error_model
@@ -341,13 +341,16 @@ def brute_force_correlated(machine: Machine, groups: list[dict], constraints, ta
         scaled = jac[None] * d[:, None, :]
         cov = scaled @ rho @ np.swapaxes(scaled, 1, 2)
         ok &= np.asarray(ball_probability(cov, radius)) >= target
+    # Ranked by the cost above each component's cheapest grade (exact differences of nearby
+    # floats), so that a fixed cost per component does not round the premiums away.
+    own = [np.array([component_cost(machine.components[c], g) for g in r]) for c, r in zip(names, ranges)]
+    premiums = [o - o.min() for o in own]
     best = (np.inf, None)
     for combo in idx[ok]:
-        grades = {c: r[k] for c, r, k in zip(names, ranges, combo)}
-        cost = scheme_cost(machine, grades)
-        if cost < best[0] - 1e-9:
-            best = (cost, grades)
-    return best
+        premium = sum(float(pr[k]) for pr, k in zip(premiums, combo))
+        if premium < best[0] - 1e-9:
+            best = (premium, {c: r[k] for c, r, k in zip(names, ranges, combo)})
+    return scheme_cost(machine, best[1]), best[1]
 
 
 WITHIN_SHOE = [{"parameters": ["a1-a2.pos.a?"], "coefficient": 0.7}]
@@ -401,6 +404,47 @@ def test_across_components_without_enumeration_is_feasible_and_bounded(shoe_last
     assert d.probability >= 0.667 - 1e-12
     if d.cost > lb + 1e-6:
         assert not d.optimal and "not proven" in d.allocation.status
+
+
+def _with_fixed_costs(shoe_last_dict: dict, unit: float, fixed: float) -> dict:
+    data = copy.deepcopy(shoe_last_dict)
+    for c in data["components"].values():
+        c["cost"]["a"] = c["cost"]["a"] * unit + fixed
+        c["cost"]["b"] = c["cost"]["b"] * unit
+    return data
+
+
+def test_a_fixed_cost_per_component_keeps_the_correlated_optimum(shoe_last_dict: dict) -> None:
+    # Assignments were ranked by differences of totals: with 1e14 on every component and
+    # premiums of ~1e-3, the enumeration returned grades 0.33 above the fixed total where
+    # 0.14 passes.
+    groups = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": -0.8}]
+    m = shoe(_with_fixed_costs(shoe_last_dict, 1e-4, 1e14), groups)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+    cost, grades = brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)
+    assert d.grades == grades and d.cost == cost and d.optimal
+
+
+def test_a_fixed_cost_per_component_leaves_no_saving_in_the_improved_design(shoe_last_dict: dict,
+                                                                           monkeypatch) -> None:
+    # Without enumeration the design is loosened one grade at a time while the true P
+    # passes. Savings taken as differences of totals of 5e14 were 0 where one component
+    # saved 0.016, and the loosening stopped with every component still able to loosen.
+    monkeypatch.setattr(correlated, "ENUMERATION_LIMIT", 0)
+    groups = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": -0.8}]
+    m = shoe(_with_fixed_costs(shoe_last_dict, 1e-4, 1e14), groups)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+
+    def passes(grades) -> bool:
+        return all(float(ball_probability(hand_covariance(m, groups, grades, st, pose), 0.05)) >= 0.667
+                   for st, pose in d.constraints)
+
+    assert passes(d.grades)
+    for c, g in d.grades.items():
+        comp = m.components[c]
+        looser = [v for v in comp.grade_values if v > g]
+        if looser and component_cost(comp, min(looser)) < component_cost(comp, g):
+            assert not passes({**d.grades, c: min(looser)}), c
 
 
 def test_one_component_with_two_scales_is_not_exact() -> None:

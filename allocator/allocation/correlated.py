@@ -29,7 +29,7 @@ Anderson's inequality). With the parameter covariance ``D C D``:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -226,13 +226,17 @@ ENUMERATION_LIMIT = 200_000
 """Largest number of grade assignments the non-exact route enumerates (in cost order)."""
 
 
-def cheapest_by_enumeration(evaluator: "TrueEvaluator", candidates: Mapping[str, Sequence[int]], cost_of,
-                            target: float, chunk: int = 2048) -> dict[str, int] | None:
+def cheapest_by_enumeration(evaluator: "TrueEvaluator", candidates: Mapping[str, Sequence[int]],
+                            component_cost: Callable[[str, int], float], target: float,
+                            chunk: int = 2048) -> dict[str, int] | None:
     """The least-cost assignment whose true P meets the target, by enumeration in cost order.
 
     Needs no monotonicity: every assignment cheaper than the one returned was evaluated
-    and fails. None when there are more than :data:`ENUMERATION_LIMIT` assignments, or
-    when none meets the target.
+    and fails. ``component_cost(component, grade)`` is one component's cost; assignments are
+    ordered by their cost above each component's cheapest candidate, a sum of non-negative
+    terms, so that a fixed cost per component (1e14 beside premiums of 1e-4) does not round
+    the premiums away as differences of totals would. None when there are more than
+    :data:`ENUMERATION_LIMIT` assignments, or when none meets the target.
     """
     from allocator.model.tolerances import sigmas
 
@@ -242,10 +246,12 @@ def cheapest_by_enumeration(evaluator: "TrueEvaluator", candidates: Mapping[str,
     if total > ENUMERATION_LIMIT:
         return None
     machine = evaluator.machine
-    # Per component and grade: its cost and the σ it gives the evaluator's parameters.
-    comp_cost = [np.array([cost_of({**{d: candidates[d][0] for d in names}, c: g})
-                           - cost_of({d: candidates[d][0] for d in names}) for g in candidates[c]]) for c in names]
-    base_cost = cost_of({d: candidates[d][0] for d in names})
+    # Per component and grade: its cost above the component's cheapest, and the σ it gives
+    # the evaluator's parameters.
+    comp_cost = []
+    for c in names:
+        own = np.array([float(component_cost(c, g)) for g in candidates[c]])
+        comp_cost.append(own - own.min())
     owner = machine.governing_component
     col = {p: i for i, p in enumerate(evaluator.parameters)}
     sd_tab = []
@@ -258,7 +264,7 @@ def cheapest_by_enumeration(evaluator: "TrueEvaluator", candidates: Mapping[str,
                     tab[gi, i] = sd[p]
         sd_tab.append(tab)
     idx = np.stack(np.unravel_index(np.arange(total), sizes), axis=1)
-    costs = base_cost + sum(comp_cost[j][idx[:, j]] for j in range(len(names)))
+    costs = sum(comp_cost[j][idx[:, j]] for j in range(len(names)))
     order = np.argsort(costs, kind="stable")
     for a in range(0, total, chunk):
         batch = idx[order[a:a + chunk]]
@@ -271,18 +277,21 @@ def cheapest_by_enumeration(evaluator: "TrueEvaluator", candidates: Mapping[str,
 
 
 def improve(evaluator: TrueEvaluator, grades: Mapping[str, int], candidates: Mapping[str, Sequence[int]],
-            cost_of, target: float) -> dict[str, int]:
-    """Loosen one grade at a time (largest saving first) while the true P meets the target."""
+            component_cost: Callable[[str, int], float], target: float) -> dict[str, int]:
+    """Loosen one grade at a time (largest saving first) while the true P meets the target.
+
+    Savings are one component's cost difference, not a difference of totals, which a fixed
+    cost per component would round away.
+    """
     current = dict(grades)
     while True:
-        base = cost_of(current)
         best: tuple[float, dict[str, int]] | None = None
         for c, gs in candidates.items():
             looser = [g for g in gs if g > current[c]]
             if not looser:
                 continue
             trial = {**current, c: min(looser)}
-            saving = base - cost_of(trial)
+            saving = float(component_cost(c, current[c])) - float(component_cost(c, trial[c]))
             if saving <= 0 or (best is not None and saving <= best[0]):
                 continue
             if evaluator.value(trial) >= target:

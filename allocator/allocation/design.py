@@ -462,7 +462,7 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
                         angle_limit=angle_limit, correlation_bound=None)
     evaluator = correlated.TrueEvaluator(machine, raw.parameters, raw.jacobians, radius, raw.groups)
     cand = dict(zip(raw.components, raw.grades))
-    costing = lambda g: scheme_cost(machine, g)  # noqa: E731
+    costing = lambda c, g: component_cost(machine.components[c], int(g))  # noqa: E731
     enumerated = correlated.cheapest_by_enumeration(evaluator, cand, costing, target)
     chosen = enumerated or correlated.improve(evaluator, surrogate.grades, cand, costing, target)
     cost = scheme_cost(machine, chosen)
