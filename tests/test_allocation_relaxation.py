@@ -53,6 +53,32 @@ def test_lower_bound_never_exceeds_the_discrete_optimum() -> None:
     assert tight >= 5  # the LMI does more than the LP on a fair share of instances
 
 
+def test_a_fixed_cost_per_component_moves_the_bound_by_that_cost() -> None:
+    # A constant per component moves every cost on the simplex by the same amount. Measured
+    # as totals, the solver's tolerances had taken a fifth off the bound at 1e8 per
+    # component and left -14 450 for 3.96 at 1e12.
+    import dataclasses
+
+    checked = 0
+    for seed in range(12):
+        problem = random_problem(300 + seed, monotone_costs=True, infeasible_fraction=0.0)
+        plain = relax(problem, refine=False)
+        oracle = brute_force(problem)
+        for offset in (1e8, 1e12):
+            fixed = dataclasses.replace(problem, costs=tuple(c + offset * (j + 1) for j, c in enumerate(problem.costs)))
+            rel = relax(fixed, refine=False)
+            added = offset * problem.n_components * (problem.n_components + 1) / 2
+            # Within the rounding of the costs (~1e-4 each at 1e12) and of their sums, which
+            # the certified bound takes off.
+            within = 1e-3 + 2.0 * float(fixed.summation_error(added))
+            assert rel.lower_bound - added == pytest.approx(plain.lower_bound, abs=within), f"seed {seed}, {offset:g}"
+            assert rel.necessary_cost - added == pytest.approx(plain.necessary_cost, abs=within), f"seed {seed}"
+            assert rel.lower_bound <= float(fixed.cost(fixed.indices_of(oracle.grades))), f"seed {seed}"
+            assert rel.lower_bound >= _axis_lp_bound(fixed) - 1e-6 * added, f"seed {seed}"
+            checked += 1
+    assert checked == 24
+
+
 def test_infinite_lower_bound_only_for_unreachable_targets() -> None:
     for seed in range(40):
         problem = random_problem(seed, monotone_costs=True, infeasible_fraction=0.5)

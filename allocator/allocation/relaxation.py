@@ -24,6 +24,7 @@ valid bound), so solver tolerances cannot push it above the true relaxation opti
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -178,9 +179,17 @@ class _LMIProblem:
         self.c_ref = c_ref
         n_vars = int(problem.offsets[-1])
         costs = problem.flat_costs
-        # Scale costs and covariances to order one for the interior-point solver.
-        self.cost_scale = max(float(np.abs(costs).max()), 1e-300)
-        self.costs = costs / self.cost_scale
+        # Costs are measured from each component's cheapest grade (a constant per component
+        # on the simplex Σλ = 1) and scaled to order one for the interior-point solver: with
+        # 1e8 on every component the solver's tolerances, relative to the total, had taken
+        # a fifth off the certified bound, and with 1e12 it was -14 450 for 3.96.
+        floors = np.array([float(np.min(c)) for c in problem.costs])
+        self.fixed_cost = float(math.fsum(floors))
+        # The rounding of adding the fixed costs back, taken off the certified bound.
+        self.fixed_rounding = float(problem.summation_error(math.fsum(np.abs(floors)))) if len(floors) else 0.0
+        premiums = costs - np.repeat(floors, np.diff(problem.offsets))
+        self.cost_scale = max(float(np.abs(premiums).max()), 1e-300)
+        self.costs = premiums / self.cost_scale
         self.blocks = problem.flat_blocks / c_ref  # (m, N, 3, 3)
         self.fixed = problem.fixed_blocks / c_ref  # (m, 3, 3)
         self.lam = cp.Variable(n_vars, nonneg=True)
@@ -247,7 +256,7 @@ class _LMIProblem:
         total = 0.0
         for j in range(self.problem.n_components):
             total += float(reduced[self.problem.offsets[j]:self.problem.offsets[j + 1]].min())
-        return (total - slack) * self.cost_scale
+        return (total - slack) * self.cost_scale + self.fixed_cost - self.fixed_rounding
 
     def design(self, lam: np.ndarray) -> ContinuousDesign:
         p = self.problem
@@ -384,7 +393,7 @@ def relax(
         lower, nec_cost, nec_design = np.inf, np.inf, None
         notes.append("necessary LMI infeasible: no assignment, discrete or continuous, meets the target")
     else:
-        nec_cost = float(lmi.cvx.value) * lmi.cost_scale
+        nec_cost = float(lmi.cvx.value) * lmi.cost_scale + lmi.fixed_cost
         certified = lmi.certified_lower_bound(1.0)
         if np.isfinite(certified):
             # Weak duality: never above the primal optimum, whatever the solver tolerance.
