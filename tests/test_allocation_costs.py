@@ -77,6 +77,18 @@ def test_bad_parameters_raise_one_line_model_errors(build, key: str) -> None:
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize("build, key", [
+    (lambda: Reciprocal(1e15 + 600.0, 2.0), "a"),
+    (lambda: ReciprocalPower(1.0, 2e15, 1.0), "b"),
+    (lambda: CostTable({4: 3e15}), "costs[4]"),
+])
+def test_a_cost_beyond_the_largest_accepted_says_the_largest(build, key: str) -> None:
+    # The message had said "a finite number >= 0" of 1e15 + 600, which is one.
+    with pytest.raises(ModelError) as info:
+        build()
+    assert info.value.key == key and "at most 1e+15" in str(info.value)
+
+
 @pytest.mark.parametrize("t", [0.0, -1.0, math.nan, None])
 def test_bad_tolerance_raises(t) -> None:
     with pytest.raises(ModelError, match="tolerance_um"):

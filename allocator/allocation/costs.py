@@ -46,7 +46,8 @@ def _is_real(value: Any) -> bool:
 
 def _check(where: str, key: str, value: Any, ok: bool, allowed: str) -> None:
     if not (_is_real(value) and ok):
-        raise ModelError(where, key, value, allowed)
+        # Every check admits magnitudes up to _LARGEST only: the message says so.
+        raise ModelError(where, key, value, f"{allowed}, at most {_LARGEST:g}")
 
 
 def _check_tolerance(where: str, tolerance_um: Any) -> float:
