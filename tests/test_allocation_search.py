@@ -268,6 +268,21 @@ def test_fixed_costs_that_cancel_or_sit_below_the_totals_keep_the_optimum(method
     assert checked >= 100
 
 
+@pytest.mark.parametrize("method", POOL_METHODS)
+def test_a_proven_optimum_reports_its_cost_as_the_lower_bound(method: str) -> None:
+    # Closed within the margin, the master's bound had read 13.49999999999993 beside a cost
+    # of 13.5 and a gap of 0 (half-integer costs, many ties).
+    checked = 0
+    for seed in range(100, 115):
+        problem = _sized(seed)
+        problem = dataclasses.replace(problem, costs=tuple(np.round(2.0 * c) / 2.0 for c in problem.costs))
+        res = _solve_or_none(problem, method=method)
+        if res is not None:
+            assert res.optimal and res.lower_bound == res.cost and res.gap == 0.0, f"seed {seed}"
+            checked += 1
+    assert checked >= 10
+
+
 def test_usable_floors_are_the_least_costs_passing_assignments_use() -> None:
     checked = 0
     for seed, problem, _, _ in _small_with_optima(30, 20_000):

@@ -559,7 +559,10 @@ def search(
     probs = problem.probabilities(best)
     optimal = status == "optimal"
     if optimal:
-        lower = min(lower, best_cost)
+        # Proven within the closing margin, as the other searches report it: lower bound
+        # and cost agree (a master bound of 13.49999999999993 beside a cost of 13.5 read
+        # as a gap that the result's gap of 0 denies).
+        lower = best_cost
     gap = 0.0 if optimal else (best_cost - lower) / max(abs(best_cost), 1e-12)
     return AllocationResult(
         grades=problem.grades_of(best),
