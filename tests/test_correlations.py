@@ -447,6 +447,30 @@ def test_a_fixed_cost_per_component_leaves_no_saving_in_the_improved_design(shoe
             assert not passes({**d.grades, c: min(looser)}), c
 
 
+@pytest.mark.parametrize("unit, fixed", [(1e-3, 0.0), (1e-3, 1e14)])
+def test_a_fixed_cost_per_component_proves_no_dearer_correlated_design(shoe_last_dict: dict, monkeypatch,
+                                                                       unit: float, fixed: float) -> None:
+    # The lambda_min bound proves the design when it meets the design's cost. Compared as
+    # totals of 5e14, the rounding (~1.1) had closed a gap of 0.11 in premiums of ~1.2 and
+    # called a design 9 % dearer than the optimum "optimal (bounds meet)".
+    monkeypatch.setattr(correlated, "ENUMERATION_LIMIT", 0)
+    groups = [{"parameters": ["a1-a2.pos.az", "o-a1.pos.az"], "coefficient": -0.8}]
+    m = shoe(_with_fixed_costs(shoe_last_dict, unit, fixed), groups)
+    d = allocate(m, mc_samples=0, with_relaxation=False)
+    result = d.allocation
+    best_cost, best = brute_force_correlated(m, groups, d.constraints, 0.667, 0.05)
+
+    def premium(grades) -> float:
+        return sum(component_cost(m.components[c], g) - min(component_cost(m.components[c], v)
+                                                            for v in m.components[c].grade_values)
+                   for c, g in grades.items())
+
+    dearer = premium(result.grades) - premium(best)
+    assert dearer > 0.05  # the improved surrogate design is not the optimum here
+    assert not result.optimal and "not proven" in result.status
+    assert result.lower_bound <= best_cost <= result.cost and result.gap >= 0.0
+
+
 def test_one_component_with_two_scales_is_not_exact() -> None:
     # ey (straightness table) and az (parallelism table over a span) scale differently
     # between grades; the plan must say so whenever the ratios differ.

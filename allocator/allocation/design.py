@@ -9,6 +9,8 @@ exact nonlinear model.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
@@ -467,17 +469,25 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
     chosen = enumerated or correlated.improve(evaluator, surrogate.grades, cand, costing, target)
     cost = scheme_cost(machine, chosen)
     bound = cost if enumerated else float("nan")
+    proven = bool(enumerated)
     if lower_bound and not enumerated:
+        # The bound and the design are compared on their cost above each component's
+        # cheapest grade (a constant per component, the same optima): as totals, the rounding
+        # of 5e14 of fixed costs had closed a gap of 0.11 in premiums of ~1.2.
+        floors = [float(np.min(c)) for c in raw.costs]
         low = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                             angle_limit=angle_limit, correlation_bound="lower")
+        low = dataclasses.replace(low, costs=tuple(c - f for c, f in zip(low.costs, floors)))
+        premium = math.fsum(c[k] - f for c, f, k in zip(raw.costs, floors, raw.indices_of(chosen)))
         try:
-            bound = solve(low, solver=solver, time_limit=time_limit).cost
+            # A time-limited solve's lower bound, not its cost, bounds the optimum.
+            least = solve(low, solver=solver, time_limit=time_limit).lower_bound
         except InfeasibleError:
-            bound = float("inf")  # cannot happen with a feasible design; kept honest
-    # Within the rounding of the sums compared, not 1e-9 of them: costs in any unit keep the
-    # test, and a fixed cost per component (1e12) must not close a gap of 282.
-    proven = bool(enumerated) or (
-        lower_bound and bound >= cost - 2.0 * raw.summation_error(max(abs(cost), abs(bound))))
+            least = float("inf")  # cannot happen with a feasible design; kept honest
+        proven = least >= premium - 2.0 * raw.summation_error(max(abs(premium), abs(least)))
+        # In the problem's units, less the rounding of adding the floors back.
+        fixed = math.fsum(floors)
+        bound = cost if proven else min(cost, fixed + least - raw.summation_error(math.fsum(map(abs, floors))))
     probabilities = dict(zip(raw.constraint_names, map(float, evaluator.probabilities(chosen))))
     return AllocationResult(
         grades=chosen, cost=cost, probability=evaluator.value(chosen), probabilities=probabilities,
