@@ -79,6 +79,23 @@ def test_a_fixed_cost_per_component_moves_the_bound_by_that_cost() -> None:
     assert checked == 24
 
 
+def test_a_grade_priced_out_of_reach_leaves_at_least_the_cheapest_grades() -> None:
+    # That grade sets the solver's scale, and its tolerances had left a dual bound of
+    # -13 640 where the components' cheapest grades sum to 13.05.
+    import dataclasses
+    import math
+
+    for seed in range(12):
+        problem = random_problem(500 + seed, monotone_costs=True, infeasible_fraction=0.0)
+        costs = [c.copy() for c in problem.costs]
+        costs[0][0] = 1e12
+        priced = dataclasses.replace(problem, costs=tuple(costs))
+        oracle = brute_force(priced)
+        rel = relax(priced, refine=False)
+        floors = math.fsum(float(c.min()) for c in priced.costs)
+        assert floors - float(priced.summation_error(floors)) <= rel.lower_bound <= oracle.cost, f"seed {seed}"
+
+
 def test_infinite_lower_bound_only_for_unreachable_targets() -> None:
     for seed in range(40):
         problem = random_problem(seed, monotone_costs=True, infeasible_fraction=0.5)

@@ -401,6 +401,10 @@ def relax(
         else:
             lower = nec_cost
             notes.append("no LMI duals returned: lower bound is the primal optimum, not certified")
+        # Every assignment costs at least its components' cheapest grades: with one grade
+        # priced 1e12 (which sets the solver's scale) the dual bound had read -13 640 where
+        # they sum to 13.05.
+        lower = max(lower, lmi.fixed_cost - lmi.fixed_rounding)
         nec_design = lmi.design(lam_nec)
 
     suf_cost = suf_design = cont_cost = cont_design = None
