@@ -81,6 +81,7 @@ def test_bad_parameters_raise_one_line_model_errors(build, key: str) -> None:
     (lambda: Reciprocal(1e15 + 600.0, 2.0), "a"),
     (lambda: ReciprocalPower(1.0, 2e15, 1.0), "b"),
     (lambda: CostTable({4: 3e15}), "costs[4]"),
+    (lambda: Reciprocal(1.0, 2.0).cost(5, 2e15), "tolerance_um"),
 ])
 def test_a_cost_beyond_the_largest_accepted_says_the_largest(build, key: str) -> None:
     # The message had said "a finite number >= 0" of 1e15 + 600, which is one.

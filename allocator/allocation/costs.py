@@ -52,7 +52,7 @@ def _check(where: str, key: str, value: Any, ok: bool, allowed: str) -> None:
 
 def _check_tolerance(where: str, tolerance_um: Any) -> float:
     if not (_is_real(tolerance_um) and tolerance_um > 0):
-        raise ModelError(where, "tolerance_um", tolerance_um, "a finite tolerance > 0 µm")
+        raise ModelError(where, "tolerance_um", tolerance_um, f"a finite tolerance > 0 µm, at most {_LARGEST:g}")
     return float(tolerance_um)
 
 
