@@ -348,7 +348,8 @@ def brute_force_correlated(machine: Machine, groups: list[dict], constraints, ta
     best = (np.inf, None)
     for combo in idx[ok]:
         premium = sum(float(pr[k]) for pr, k in zip(premiums, combo))
-        if premium < best[0] - 1e-9:
+        # Relative: an absolute 1e-9 had kept a dearer assignment with costs ×1e-12.
+        if premium < best[0] * (1.0 - 1e-12):
             best = (premium, {c: r[k] for c, r, k in zip(names, ranges, combo)})
     return scheme_cost(machine, best[1]), best[1]
 
