@@ -219,8 +219,9 @@ def test_fixed_costs_credits_and_priced_grades_together_keep_the_optimum(method:
     # A fixed cost beside a grade priced out of reach (whose spread hid the fixed cost);
     # premiums of 1e-10 beside 1e12 on one component (below the rounding of the totals); a
     # credit of -1e12 or -1e20 on a grade that never passes (which makes every passing
-    # assignment's cost above the cheapest grades large, or swallows premiums of 1e-10). Each keeps the optimum of its premiums (costs
-    # less each component's cheapest, exact in floats), brute force's too.
+    # assignment's cost above the cheapest grades large, or swallows premiums of 1e-10).
+    # Each keeps the optimum of its premiums (costs less each component's cheapest, exact
+    # in floats), brute force's too.
     checked = 0
     # (The credit's grade never passes: the optima are the problem's own.)
     for seed, problem, plain, _ in _small_with_optima(30, 20_000):

@@ -570,12 +570,12 @@ def solve(
     costs or 2^16 times the smallest step between two grades' costs (a large fixed cost per
     component), grades that no optimum can use are priced down to just out of reach, costs
     are measured from each component's cheapest usable grade where fixed costs dwarf the
-    premiums, and the costs are scaled by the power of two that brings the premiums an optimum can have into [1, 2^40], so that the
-    solvers' tolerances, absolute near zero and relative to the total, stay small beside the
-    premiums and no cost reaches HiGHS's infinity (1e20). The result's cost is recomputed
-    in the problem's own units. Proven optimal holds to the searches' relative margins (the
-    tangent search closes a box whose bound is within 1e-9 of the incumbent's), not to the
-    last bit.
+    premiums, and the costs are scaled by the power of two that brings the premiums an
+    optimum can have into [1, 2^40], so that the solvers' tolerances, absolute near zero
+    and relative to the total, stay small beside the premiums and no cost reaches HiGHS's
+    infinity (1e20). The result's cost is recomputed in the problem's own units. Proven
+    optimal holds to the searches' relative margins (the tangent search closes a box whose
+    bound is within 1e-9 of the incumbent's), not to the last bit.
 
     Returns
     -------

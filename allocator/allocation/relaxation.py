@@ -186,7 +186,7 @@ class _LMIProblem:
         floors = np.array([float(np.min(c)) for c in problem.costs])
         self.fixed_cost = float(math.fsum(floors))
         # The rounding of adding the fixed costs back, taken off the certified bound.
-        self.fixed_rounding = float(problem.summation_error(math.fsum(np.abs(floors)))) if len(floors) else 0.0
+        self.fixed_rounding = float(problem.summation_error(math.fsum(np.abs(floors))))
         premiums = costs - np.repeat(floors, np.diff(problem.offsets))
         self.cost_scale = max(float(np.abs(premiums).max()), 1e-300)
         self.costs = premiums / self.cost_scale
