@@ -310,6 +310,7 @@ def test_time_limited_bounds_stay_below_the_optimum_under_a_fixed_cost(monkeypat
             res = _solve(shifted, method=method, time_limit=0.001, progress=seen.append)
             assert res.lower_bound <= optimum <= res.cost, f"seed {seed}, {method}"
             assert all(s["lower_bound"] <= optimum for s in seen if "lower_bound" in s), f"seed {seed}, {method}"
+            assert all(s["upper_bound"] >= optimum for s in seen if "upper_bound" in s), f"seed {seed}, {method}"
             checked += 1
     assert checked >= 60
 

@@ -410,8 +410,9 @@ class _Units:
     slack: float
 
     def total(self, value: float, lower: bool = True) -> float:
-        """A total in the problem's units; ``lower`` takes the slack off (for a bound)."""
-        return math.ldexp(value, -self.exponent) + self.shift - (self.slack if lower else 0.0)
+        """A total in the problem's units, the slack taken off for a lower bound (``lower``)
+        and added for an upper bound, so that each stays on its side of the float costs."""
+        return math.ldexp(value, -self.exponent) + self.shift + (-self.slack if lower else self.slack)
 
 
 def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
