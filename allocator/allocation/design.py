@@ -478,7 +478,7 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
         low = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                             angle_limit=angle_limit, correlation_bound="lower")
         low = dataclasses.replace(low, costs=tuple(c - f for c, f in zip(low.costs, floors)))
-        premium = math.fsum(c[k] - f for c, f, k in zip(raw.costs, floors, raw.indices_of(chosen)))
+        premium = float(raw.excess(raw.indices_of(chosen)))
         try:
             # A time-limited solve's lower bound, not its cost, bounds the optimum.
             least = solve(low, solver=solver, time_limit=time_limit).lower_bound

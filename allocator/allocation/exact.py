@@ -401,9 +401,9 @@ _LARGE_TOTAL = 2.0**20
 @dataclass(frozen=True)
 class _Units:
     """How the totals the solvers see map back to the problem's: ``c = c' · 2^-exponent + shift``,
-    ``shift`` the sum of the per-component floors taken off (or 0), less ``slack``: the
-    rounding of that addition and of the problem's own sums, so that a bound stays below the
-    float cost of every optimum."""
+    ``shift`` the sum of the per-component floors taken off (or 0); ``slack`` is the rounding
+    of that addition and of the problem's own sums, taken off a lower bound and added to an
+    upper one, so that each stays on its side of the float cost of every optimum."""
 
     exponent: int
     shift: float
@@ -427,14 +427,14 @@ def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
     return fixed > _OFFSET_RATIO * spread or fixed > _STEP_RATIO * step
 
 
-def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarray
+def _normalised(problem: AllocationProblem, floors: np.ndarray, room: float
                 ) -> tuple[AllocationProblem, _Units] | None:
     """The problem with the costs the solvers see, and how their totals map back.
 
     ``floors`` are the least costs of usable grades (:meth:`AllocationProblem.usable_floors`),
-    ``L`` their sum, and ``first`` a passing assignment dearer than that,
-    so that every optimum costs between ``L`` and its cost ``U``, at most its excess
-    ``U − L`` (:meth:`AllocationProblem.excess`) above the cheapest grades. A grade dearer
+    ``L`` their sum, and ``room`` the excess ``U − L`` (:meth:`AllocationProblem.excess`)
+    above the cheapest grades of a passing assignment dearer than that, of cost ``U``, so
+    that every optimum costs between ``L`` and ``U``. A grade dearer
     than its component's cheapest by more than ``U − L`` can never be part of an optimum;
     its cost is capped at ``2 (U − L)`` above that cheapest (which keeps it out of every
     optimum and makes every cost a lower bound of the true one, so bounds stay certified).
@@ -447,7 +447,6 @@ def _normalised(problem: AllocationProblem, floors: np.ndarray, first: np.ndarra
     this changes anything.
     """
     low = float(sum(floors))
-    room = float(problem.excess(first, floors))
     # Σ|floor|, not |L|: floors of +1e15 and −1e15 cancel in L but would reach the solvers.
     magnitude = sum(abs(f) for f in floors)
     shifted = magnitude > _OFFSET_RATIO * room
@@ -615,9 +614,10 @@ def solve(
     if _needs_normalising(problem, low):
         first = search._repair(problem, cheapest)
         floors = problem.usable_floors()
-        if float(problem.excess(first, floors)) <= 0.0:
+        room = float(problem.excess(first, floors))
+        if room <= 0.0:
             return known_optimum(problem, first, started)
-        normalised = _normalised(problem, floors, first)
+        normalised = _normalised(problem, floors, room)
         if normalised is not None:
             found = _route(normalised[0], use_highspy, solver=solver, time_limit=time_limit,
                            strengthen=strengthen, method=method, pool=pool,
