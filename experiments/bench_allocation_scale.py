@@ -262,7 +262,7 @@ def readme_block(record: dict[str, Any]) -> str:
         f"after: `solve`'s default, before: the lattice search alone ({b_limit:g} s), same seeds; "
         f"{workers} processes: the default with `workers={workers}` where it takes the tangent search "
         f"(both cores; load average {_span(par_loads) if par_loads else '–'} before those runs). Boxes, LP "
-        "solves (the tangent search's; the lattice search counts none) and cut rows are medians:"
+        "solves (the tangent search's box LPs, the lattice search's hull-cut LP) and cut rows are medians:"
     )
     lines = textwrap.wrap(prose, width=90) + [""] + textwrap.wrap(table_note, width=90) + [
         "",

@@ -139,6 +139,33 @@ def test_time_limited_lattice_run_reports_progress_and_a_valid_certificate() -> 
     assert all(b2 >= b1 - 1e-9 for b1, b2 in zip(bounds, bounds[1:]))
 
 
+@pytest.mark.skipif(not available(), reason="highspy is not installed")
+def test_the_lattice_search_reports_its_lp_solves(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Counted at the HiGHS call itself, not from the search's own counter.
+    runs = []
+    original = lattice._BoxLP.bound
+
+    def counted(self, lo, hi):
+        model = self.h
+        run = model.run
+        model.run = lambda: (runs.append(1), run())[1]
+        try:
+            return original(self, lo, hi)
+        finally:
+            model.run = run
+
+    monkeypatch.setattr(lattice._BoxLP, "bound", counted)
+    for seed in (2, 5, 11):
+        problem = random_problem(seed, n_parameters=(20, 30), n_components=10, n_grades=(6, 8),
+                                 n_constraints=6, monotone_costs=True, infeasible_fraction=0.0)
+        states: list[dict] = []
+        runs.clear()
+        res = solve(problem, method="lattice", progress=states.append)
+        assert res.optimal and res.iterations == len(runs) > 0, f"seed {seed}"
+        assert res.to_dict()["search"]["master_solves"] == res.iterations
+        assert all(s["master_solves"] <= res.iterations for s in states)
+
+
 def test_auto_takes_the_lattice_only_where_components_act_on_most_constraints() -> None:
     dense = random_problem(2, n_parameters=(12, 16), n_components=6, n_grades=(5, 6), n_constraints=3,
                            monotone_costs=True, infeasible_fraction=0.0)

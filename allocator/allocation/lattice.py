@@ -277,8 +277,8 @@ def lattice_search(
     progress
         Called about twice a second with the search state (``elapsed_s``,
         ``lower_bound``, ``upper_bound``, ``nodes``, ``open``, ``evaluations`` (assignments
-        whose probability was computed); ``master_solves`` 0 and
-        ``cuts`` for the same display as the master-based search).
+        whose probability was computed), ``master_solves`` (the box LP's solves) and
+        ``cuts``, for the same display as the master-based search).
 
     Returns
     -------
@@ -409,7 +409,7 @@ def lattice_search(
             last_report = now
             progress({"elapsed_s": now - start, "lower_bound": heap[0][0] if heap else best_cost,
                       "upper_bound": best_cost, "nodes": nodes, "open": len(heap), "evaluations": evaluations,
-                      "master_solves": 0,
+                      "master_solves": lp.solves if lp.ok else 0,
                       "cuts": dict(counts)})
 
     lower = best_cost if (status == "optimal" or not heap) else min(best_cost, heap[0][0])
@@ -425,7 +425,7 @@ def lattice_search(
         probability=float(problem.combine(probs).min()),
         probabilities=dict(zip(problem.constraint_names, map(float, probs))),
         optimal=optimal,
-        iterations=0,  # no MILP master: the work is in ``nodes``
+        iterations=lp.solves if lp.ok else 0,  # the box LP's solves; no MILP master
         cuts=counts,
         solve_time_s=elapsed,
         solver="lattice-bb",

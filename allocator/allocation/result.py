@@ -27,8 +27,9 @@ class AllocationResult:
         Whether the assignment is proven least-cost among all that meet the target, to the
         searches' relative margins (a bound within 1e-9 of the cost closes a box).
     iterations
-        Master (MILP) solves for the exact method (0 for the lattice search, which has no
-        master); assignments evaluated for brute force.
+        Master solves of the exact search: MILP solves for the persistent master and the
+        cvxpy route, LP solves for the branch and bound searches (the tangent search's
+        box LPs, the lattice search's hull-cut LP); assignments evaluated for brute force.
     cuts
         Number of cuts added, by kind (``"initial"``, ``"eigen"``, ``"no_good"``).
     solve_time_s

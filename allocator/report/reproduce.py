@@ -470,7 +470,7 @@ def render(machine, results, rows, findings, best, robust, yield_mc) -> str:
         *opt_rows,
         "",
         f"The optimum is {'proven least-cost' if best.optimal else 'the best found (not proven optimal)'}: "
-        f"{best.allocation.iterations} MILP solves, {_cuts_text(best.allocation.cuts)}, "
+        f"{best.allocation.iterations} solves ({best.allocation.solver}), {_cuts_text(best.allocation.cuts)}, "
         f"{best.exact_time_s:.2f} s of exact search; its own critical pose is station {best.critical.station}, "
         f"{_pose(best.critical.pose)}."
         + (f" Monte Carlo on the nonlinear model: {bmc.p:.4f} [{bmc.ci[0]:.4f}, {bmc.ci[1]:.4f}]." if bmc else ""),
