@@ -89,6 +89,20 @@ def test_grade_index_round_trip() -> None:
         p.indices_of({"x": 3})
 
 
+def test_cost_floors_are_the_least_cost_of_every_assignment_and_the_zero_of_excess() -> None:
+    # Oracle: every assignment enumerated; costs that are not monotone, a credit included.
+    for seed in range(20):
+        p = random_problem(seed, n_components=(2, 4), n_grades=(2, 4))
+        p = dataclasses.replace(p, costs=tuple(c - 3.0 * (j == 0) for j, c in enumerate(p.costs)))
+        every = np.stack(np.meshgrid(*[np.arange(k) for k in p.n_grades], indexing="ij"), -1).reshape(-1, p.n_components)
+        costs = np.asarray(p.cost(every))
+        floors = p.cost_floors()
+        assert float(sum(floors)) == pytest.approx(costs.min(), rel=1e-12, abs=1e-12), f"seed {seed}"
+        assert float(p.cost(p.cheapest())) == pytest.approx(costs.min(), rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(p.excess(every), costs - float(sum(floors)), rtol=0, atol=1e-9)
+        assert float(np.min(p.excess(every))) == 0.0
+
+
 def test_with_target_keeps_everything_else() -> None:
     p = _small()
     q = p.with_target(0.9)

@@ -561,7 +561,6 @@ def tangent_search(
     start = time.perf_counter()
     target = problem.target
     n_grades = np.array(problem.n_grades, dtype=np.int64)
-    costs = problem.costs
 
     cheapest = problem.cheapest()
     best = _repair(problem, cheapest)
@@ -576,7 +575,7 @@ def tangent_search(
     heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
     tie = itertools.count()
     # Every assignment costs at least the sum of the components' cheapest grades.
-    floor = float(sum(float(np.min(c)) for c in costs))
+    floor = float(sum(problem.cost_floors().tolist()))
     heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
     deadline = start + time_limit
     nodes = 0

@@ -474,7 +474,7 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
         # The bound and the design are compared on their cost above each component's
         # cheapest grade (a constant per component, the same optima): as totals, the rounding
         # of 5e14 of fixed costs had closed a gap of 0.11 in premiums of ~1.2.
-        floors = [float(np.min(c)) for c in raw.costs]
+        floors = raw.cost_floors().tolist()
         low = build_problem(machine, constraints, target=target, radius=radius, grades=grades,
                             angle_limit=angle_limit, correlation_bound="lower")
         low = dataclasses.replace(low, costs=tuple(c - f for c, f in zip(low.costs, floors)))

@@ -418,10 +418,11 @@ class _Units:
 def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
     if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
         return True
-    fixed = sum(abs(float(np.min(c))) for c in problem.costs)
+    floors = problem.cost_floors()
+    fixed = sum(np.abs(floors).tolist())
     if fixed >= _LARGE_TOTAL:
         return True
-    spread = sum(float(np.max(c) - np.min(c)) for c in problem.costs)
+    spread = sum(float(np.max(c)) - f for c, f in zip(problem.costs, floors.tolist()))
     steps = [np.diff(np.unique(c)) for c in problem.costs]
     step = min((float(np.min(d)) for d in steps if d.size), default=math.inf)
     return fixed > _OFFSET_RATIO * spread or fixed > _STEP_RATIO * step

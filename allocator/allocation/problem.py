@@ -337,6 +337,11 @@ class AllocationProblem:
             total += c[batch[:, j]]
         return float(total[0]) if idx.ndim == 1 else total
 
+    def cost_floors(self) -> np.ndarray:
+        """Per component, its cheapest grade's cost ``min_g c_jg``: every assignment costs at
+        least their sum, and costs measured from them drop a constant per component."""
+        return np.array([float(np.min(c)) for c in self.costs])
+
     def usable_floors(self) -> np.ndarray:
         """Per component, the least cost of a grade that some passing assignment can use.
 
@@ -350,7 +355,7 @@ class AllocationProblem:
         for j in range(self.n_components):
             points[self.offsets[j]:self.offsets[j + 1], j] = np.arange(self.n_grades[j])
         ok = np.asarray(self.meets_target(points))
-        floors = np.array([float(np.min(c)) for c in self.costs])
+        floors = self.cost_floors()
         for j, c in enumerate(self.costs):
             usable = ok[self.offsets[j]:self.offsets[j + 1]]
             if usable.any():
@@ -367,9 +372,9 @@ class AllocationProblem:
         idx = np.asarray(indices, dtype=np.int64)
         batch = np.atleast_2d(idx)
         total = np.zeros(batch.shape[0])
+        floors = self.cost_floors() if floors is None else floors
         for j, c in enumerate(self.costs):
-            floor = c.min() if floors is None else floors[j]
-            total += (c - floor)[batch[:, j]]
+            total += (c - floors[j])[batch[:, j]]
         return float(total[0]) if idx.ndim == 1 else total
 
     def summation_error(self, size: float | np.ndarray) -> float | np.ndarray:

@@ -183,7 +183,7 @@ class _LMIProblem:
         # on the simplex Σλ = 1) and scaled to order one for the interior-point solver: with
         # 1e8 on every component the solver's tolerances, relative to the total, had taken
         # a fifth off the certified bound, and with 1e12 it was -14 450 for 3.96.
-        floors = np.array([float(np.min(c)) for c in problem.costs])
+        floors = problem.cost_floors()
         self.fixed_cost = float(math.fsum(floors))
         # The rounding of adding the fixed costs back, taken off the certified bound.
         self.fixed_rounding = float(problem.summation_error(math.fsum(np.abs(floors))))

@@ -454,7 +454,7 @@ def search(
     best = problem.tightest()
     best_cost = float(problem.cost(best))
     # Every component at its cheapest grade: the trivial bound, until a master solve.
-    lower = float(sum(float(c.min()) for c in problem.costs))
+    lower = float(sum(problem.cost_floors().tolist()))
     orders = _orders(problem.n_components)
     solves = 0
     status = "optimal"
