@@ -304,13 +304,33 @@ def test_a_failed_report_leaves_the_old_folder_as_it_was(capsys: pytest.CaptureF
 
 
 def test_signals_are_held_back_while_a_folder_moves_into_place() -> None:
+    # Python's own Ctrl-C handler, whatever this process inherited: a job started in the
+    # background of a shell ignores SIGINT, and the block hands the signal back to that.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     order = []
-    with pytest.raises(KeyboardInterrupt):
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals_deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                order.append("moved")
+            order.append("after")  # not reached: the interrupt lands as the block ends
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert order == ["moved"]
+
+
+def test_an_ignored_interrupt_stays_ignored_after_the_block() -> None:
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    order = []
+    try:
         with signals_deferred():
             os.kill(os.getpid(), signal.SIGINT)
             order.append("moved")
-        order.append("after")  # not reached: the interrupt lands as the block ends
-    assert order == ["moved"]
+        order.append("after")
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert order == ["moved", "after"]
 
 
 def subprocess_env() -> dict[str, str]:
