@@ -142,6 +142,51 @@ def test_many_equal_weights_match_chi2_k(k):
     assert np.max(np.abs(quadratic_form_cdf(np.full(k, 0.5), 0.5 * x) - p)) < 1e-10
 
 
+@pytest.mark.parametrize(("k", "bound"), [(10, 1e-12), (20, 1e-12), (150, 1e-11), (300, 1e-11)])
+def test_equal_weights_up_to_300_match_chi2_k_to_the_documented_error(k, bound):
+    p = np.concatenate([np.geomspace(1e-9, 0.5, 60), 1.0 - np.geomspace(0.5, 1e-9, 60)])
+    x = stats.chi2.ppf(p, k)
+    assert np.max(np.abs(quadratic_form_cdf(np.ones(k), x) - stats.chi2.cdf(x, k))) < bound
+
+
+@pytest.mark.parametrize("width", [11, 50, 150, 1000])
+def test_zero_weights_change_nothing_alone_or_beside_a_long_form(width):
+    # Three unit weights padded with zeros are χ²_3, alone and in a batch with a row whose
+    # weights are all positive, and each row has the same bits either way.
+    x3 = stats.chi2.ppf([1e-6, 1e-3, 0.1, 0.5, 0.9, 0.999, 1.0 - 1e-6], 3)
+    padded = np.zeros(width)
+    padded[:3] = 1.0
+    full = np.ones(min(width, 300))
+    full = np.concatenate([full, np.zeros(width - full.size)])
+    for x in x3:
+        alone = quadratic_form_cdf(padded, x)
+        assert abs(alone - stats.chi2.cdf(x, 3)) < 1e-12
+        batch = quadratic_form_cdf(np.stack([padded, full]), [x, float(full.sum())])
+        assert batch[0] == alone
+        assert batch[1] == quadratic_form_cdf(full, float(full.sum()))
+
+
+def test_a_large_rank_three_covariance_is_its_three_eigenvalues():
+    # eigvalsh leaves ~397 round-off residues of ~1e-17 for the zero eigenvalues; they are
+    # zeros, not 397 more weights.
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(400, 400)))
+    cov = q[:, :3] @ np.diag([1.0, 0.5, 0.2]) @ q[:, :3].T
+    cov = 0.5 * (cov + cov.T)
+    for r in (0.3, 1.0, 3.0):
+        assert abs(ball_probability(cov, r) - quadratic_form_cdf([1.0, 0.5, 0.2], r * r)) < 1e-12
+
+
+def test_more_than_300_positive_weights_are_refused_with_the_count():
+    with pytest.raises(AllocatorError, match=r"quadratic_form_cdf: 301 positive weights; allowed: at most 300"):
+        quadratic_form_cdf(np.ones(301), 301.0)
+    with pytest.raises(AllocatorError, match=r"402 positive weights \(item 1\); allowed: at most 300"):
+        quadratic_form_cdf(np.stack([np.r_[1.0, np.zeros(401)], np.ones(402)]), [1.0, 2.0])
+    with pytest.raises(AllocatorError, match=r"ball_probability: 1000 positive eigenvalues; allowed: at most 300"):
+        ball_probability(np.eye(1000), 30.0)
+    assert quadratic_form_cdf(np.r_[np.ones(300), np.zeros(700)], 300.0) == pytest.approx(
+        stats.chi2.cdf(300.0, 300), abs=1e-12)
+
+
 # ---------------------------------------------------------------- hard cases vs the reference
 
 HARD_WEIGHTS = [

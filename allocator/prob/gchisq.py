@@ -35,7 +35,11 @@ Error budget
 * quadrature: ``3.89^(−N)`` times the size of the integrand; N = 28 for k ≤ 10
   weights. For more weights the distribution concentrates, the nearest branch
   point moves to ``z ≈ −k/2`` and N grows like ``6 √k`` (see :func:`_node_count`),
-  keeping the error under 1e-12 against the χ²_k CDF up to k = 200.
+  keeping the error under 1e-12 against the χ²_k CDF up to k = 20 and under 1e-11 up
+  to k = 300 positive weights (9e-12 at 300, on 120 quantiles from 1e-9 to 1 − 1e-9;
+  zeros are factors of exactly 1 and do not count). Beyond that the rounding below
+  grows (5e-11 at k = 400, 1e-6 at 550) and the functions refuse the input rather
+  than answer wrongly.
 * rounding: at most about ``ε_mach Σ_k |c_k| / sin(arg z_k)^(k/2)``, because
   ``|1 + u z| ≥ sin(arg z)`` for ``u ≥ 0``; that is 5e-14 for k = 3.
 
@@ -48,6 +52,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -68,23 +73,66 @@ _BLOCK_ENTRIES = 1 << 15
 # returned as 0 so that 2 w / x cannot overflow.
 _U_MAX = 1e250
 
+# Positive weights (eigenvalues) a form may have: the error bound is measured to here.
+_K_MAX = 300
+
 # Relative size of the negative eigenvalues and asymmetry that round-off can explain.
 _PSD_RTOL = 1e-10
 _SYM_RTOL = 1e-9
 
 
-def _node_count(k: int) -> int:
-    """Contour points N for k weights.
+def _node_count(u: np.ndarray) -> np.ndarray:
+    """Contour points N per row of u (m, k), from the row's positive weights k⁺.
 
-    N = 28 keeps the quadrature error near 1e-15 for k ≤ 10. More equal weights
+    N = 28 keeps the quadrature error near 1e-15 for k⁺ ≤ 10. More equal weights
     concentrate Q around its mean, putting a branch point of order k/2 at z ≈ −k/2,
-    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k keeps it well
-    inside, measured against the χ²_k CDF up to k = 200.
+    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k⁺ keeps it well
+    inside, measured against the χ²_k CDF up to k = 300. Zeros are factors of 1 and do not
+    count: counting them would stretch the contour, whose right end ``e^(0.17 N)`` must
+    then cancel (three unit weights beside 997 zeros had come out 0.19 off; beside 47 zeros
+    in a batch with a row of 50 weights, 3e-11).
     """
-    if k <= 10:
-        return 28
-    n = math.ceil(20.0 + 6.0 * math.sqrt(k))
-    return n + (n % 2)
+    counts = np.count_nonzero(u, axis=1)
+    n = np.ceil(20.0 + 6.0 * np.sqrt(counts)).astype(np.int64)
+    return np.where(counts <= 10, 28, n + n % 2)
+
+
+def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object]) -> object:
+    """``evaluate(rows, N)`` over the rows of u grouped by their node count, so that a row
+    gives the same bits alone or in any batch; results are arrays (or tuples of arrays)
+    whose first axis is the row."""
+    if u.shape[1] <= 10:
+        return evaluate(u, 28)
+    n = _node_count(u)
+    levels = np.unique(n)
+    if len(levels) == 1:
+        return evaluate(u, int(levels[0]))
+    parts = {int(v): evaluate(u[n == v], int(v)) for v in levels}
+    first = next(iter(parts.values()))
+    if isinstance(first, tuple):
+        outs = tuple(np.empty((u.shape[0],) + f.shape[1:]) for f in first)
+        for v, part in parts.items():
+            for out, piece in zip(outs, part):
+                out[n == v] = piece
+        return outs
+    out = np.empty((u.shape[0],) + first.shape[1:])
+    for v, part in parts.items():
+        out[n == v] = part
+    return out
+
+
+def _check_count(w: np.ndarray, func: str, what: str) -> None:
+    """Refuse forms with more positive weights than the error bound is measured for."""
+    if w.shape[-1] <= _K_MAX:
+        return
+    counts = np.count_nonzero(np.atleast_2d(w) > 0.0, axis=-1)
+    i = int(np.argmax(counts))
+    if counts[i] > _K_MAX:
+        at = f" (item {i})" if w.ndim > 1 and w.shape[0] > 1 else ""
+        raise AllocatorError(
+            f"{func}: {counts[i]} positive {what}{at}; allowed: at most {_K_MAX}, the most for which "
+            f"the contour sum's error is measured below 1e-11"
+        )
 
 
 @functools.lru_cache(maxsize=16)
@@ -119,10 +167,15 @@ def _beyond_range(w_max: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _contour_sum(u: np.ndarray) -> np.ndarray:
     """Unclipped contour sum for rows of u = 2 w / x, shape (m, k), finite, ≥ 0, ≤ _U_MAX."""
-    zr, zi, cr, ci = _talbot_nodes(_node_count(u.shape[1]))
+    return _by_node_count(u, _contour_sum_at)  # type: ignore[return-value]
+
+
+def _contour_sum_at(u: np.ndarray, nodes: int) -> np.ndarray:
+    """:func:`_contour_sum` with ``nodes`` contour points."""
+    zr, zi, cr, ci = _talbot_nodes(nodes)
     rows = max(1, _BLOCK_ENTRIES // (u.shape[1] * zr.shape[0]))
     if u.shape[0] > rows:
-        return np.concatenate([_contour_sum(u[i : i + rows]) for i in range(0, u.shape[0], rows)])
+        return np.concatenate([_contour_sum_at(u[i : i + rows], nodes) for i in range(0, u.shape[0], rows)])
     # Real arithmetic on 1 + u z = a + i b. The product of the principal roots
     # Π (1 + u_i z)^(−1/2) is Π |1 + u_i z|^(−1/2) · exp(−(i/2) Σ arg(1 + u_i z)); summing
     # the arguments (each in [0, π) for Im z > 0), not taking one root of the product,
@@ -170,8 +223,9 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
     """CDF of a positive-weight generalized chi-square, ``P(Σ_i w_i Z_i² ≤ x)``.
 
     The ``Z_i`` are independent standard normals. Absolute error below 1e-12 for
-    any weights (ratios of 10⁶ and exact zeros included) and any ``x``; see the
-    module notes for the method and its error budget.
+    any weights up to 20 positive ones (ratios of 10⁶ and exact zeros included) and
+    below 1e-11 up to 300, for any ``x``; see the module notes for the method and its
+    error budget.
 
     Parameters
     ----------
@@ -190,8 +244,9 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
     Raises
     ------
     AllocatorError
-        On negative or non-finite weights, non-finite ``x``, or shapes that do not
-        match.
+        On negative or non-finite weights, non-finite ``x``, shapes that do not
+        match, or more than 300 positive weights in a form (the error bound above is
+        measured to there).
     """
     func = "quadratic_form_cdf"
     w = finite_array("weights", weights, func)
@@ -204,6 +259,7 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
     if negative.any():
         idx = first_bad(negative)
         raise AllocatorError(f"{func}: weight {show(w[idx])} at index {index_text(idx)} is negative; allowed: weights >= 0")
+    _check_count(w, func, "weights")
     scalar = w.ndim == 1 and xs.ndim == 0
     if w.ndim == 2 and xs.ndim == 1 and xs.shape[0] != w.shape[0]:
         raise AllocatorError(
@@ -225,7 +281,12 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     derivative is the Bromwich integral of another transform analytic off the negative real
     axis, so the same contour and nodes give it with the same kind of error.
     """
-    zr, zi, cr, ci = _talbot_nodes(_node_count(u.shape[1]))
+    return _by_node_count(u, _contour_sum_gradient_at)  # type: ignore[return-value]
+
+
+def _contour_sum_gradient_at(u: np.ndarray, nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_contour_sum_gradient` with ``nodes`` contour points."""
+    zr, zi, cr, ci = _talbot_nodes(nodes)
     uu = u[:, :, None]
     a = 1.0 + uu * zr
     b = uu * zi
@@ -360,7 +421,8 @@ def ball_probability(cov: object, radius: object) -> float | np.ndarray:
     ------
     AllocatorError
         On non-finite entries, a non-square or asymmetric matrix, a negative
-        eigenvalue beyond round-off, or a radius that is not > 0.
+        eigenvalue beyond round-off, more than 300 positive eigenvalues (for ``d > 10``,
+        those within ``d ε λ_max`` of zero count as zero), or a radius that is not > 0.
     """
     func = "ball_probability"
     s = finite_array("cov", cov, func)
@@ -404,7 +466,7 @@ def _eigenvalues_one(s: np.ndarray, func: str) -> np.ndarray:
     top = max(-low, float(lam[-1]))
     if low < -_PSD_RTOL * top:
         raise _indefinite_error(func, None, low, top)
-    return np.maximum(lam, 0.0)
+    return _counted(_round_off_zeroed(lam[None, :]), func)[0]
 
 
 def _eigenvalues_stack(s: np.ndarray, func: str) -> np.ndarray:
@@ -421,4 +483,23 @@ def _eigenvalues_stack(s: np.ndarray, func: str) -> np.ndarray:
     if bad.any():
         i = int(np.argmax(bad))
         raise _indefinite_error(func, i, float(lam[i, 0]), float(top[i]))
-    return np.maximum(lam, 0.0)
+    return _counted(_round_off_zeroed(lam), func)
+
+
+def _round_off_zeroed(lam: np.ndarray) -> np.ndarray:
+    """Eigenvalues (m, d) with round-off negatives set to zero and, for d > 10, the positive
+    ones within eigvalsh's round-off of zero (``d ε λ_max``) as well: a rank-3 covariance of
+    size 400 has ~397 residues near 1e-17, which would count as weights and stretch the
+    contour (see :func:`_positive_count`). Up to d = 10 the node count is fixed and the
+    values are the same bits as before."""
+    lam = np.maximum(lam, 0.0)
+    d = lam.shape[-1]
+    if d <= 10:
+        return lam
+    floor = d * np.finfo(float).eps * lam.max(axis=-1, keepdims=True)
+    return np.where(lam <= floor, 0.0, lam)
+
+
+def _counted(lam: np.ndarray, func: str) -> np.ndarray:
+    _check_count(lam, func, "eigenvalues")
+    return lam
