@@ -226,3 +226,21 @@ def test_grouped_constraints_product_equals_brute_force() -> None:
         plain = brute_force(base)
         assert plain is not None and plain.cost <= ref.cost + 1e-9
     assert checked >= 20
+
+
+def test_a_target_met_to_the_last_bit_is_met_alike_by_every_route() -> None:
+    # The target is an assignment's own probability, as the problem computes it: whether
+    # it passes hangs on the last bit, and every route of solve (enumeration included)
+    # must assemble the covariances as the problem does, and so agree.
+    # (Seeds 516 and 526 had the enumeration alone differ from the searches.)
+    for seed in range(510, 530):
+        base = random_problem(seed, monotone_costs=seed % 2 == 0, n_components=(2, 5), n_grades=(2, 5),
+                              n_constraints=(1, 3), infeasible_fraction=0)
+        rng = np.random.default_rng(seed)
+        point = np.array([rng.integers(k) for k in base.n_grades])
+        problem = base.with_target(float(base.min_probability(point)))
+        costs = {method: solve(problem, method=method).cost for method in ("auto", "highspy", "lattice", "tangent")}
+        reference = brute_force(problem, blocks=True)
+        assert reference is not None and reference.cost <= float(problem.cost(point)) + 1e-12
+        for method, cost in costs.items():
+            assert cost == pytest.approx(reference.cost, rel=1e-12), f"seed {seed}, {method}"

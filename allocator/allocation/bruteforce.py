@@ -2,6 +2,10 @@
 
 Independent of the exact method's machinery on purpose: covariances are assembled
 from the full variance vector ``J_i diag(v) J_iᵀ``, not from the precomputed blocks.
+The two differ in the last bits, so that an assignment whose probability equals the
+target to the last bit may pass one and fail the other; :func:`solve`, which enumerates
+small problems, asks for the blocks (``blocks=True``) and so judges every assignment
+exactly as its other searches do.
 """
 
 from __future__ import annotations
@@ -18,6 +22,9 @@ from allocator.prob import ball_probability
 __all__ = ["brute_force", "enumerate_assignments", "all_optima"]
 
 _CHUNK = 1 << 14
+# Entries of the (rows, components, constraints, 3, 3) gather of the blocks per evaluation:
+# 32 MB, whatever the problem's size.
+_GATHER_ENTRIES = 1 << 22
 
 
 def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> Iterator[np.ndarray]:
@@ -29,7 +36,7 @@ def enumerate_assignments(problem: AllocationProblem, chunk: int = _CHUNK) -> It
         yield np.stack(np.unravel_index(flat, sizes), axis=1).astype(np.int64)
 
 
-def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray
+def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray, blocks: bool = False
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The costs above the floors that order a chunk ``(b,)``, their tie tolerances ``(b,)``
     and the probabilities ``(b, m)``."""
@@ -38,9 +45,13 @@ def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray
     for j in range(problem.n_components):
         var += problem.variances[j][idx[:, j]]
         size += np.abs(problem.costs[j][idx[:, j]])
-    jac = problem.jacobians
-    cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
-    p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
+    if blocks:
+        rows = max(1, _GATHER_ENTRIES // (9 * problem.n_components * problem.n_constraints))
+        p = np.concatenate([problem.probabilities(idx[i:i + rows]) for i in range(0, idx.shape[0], rows)])
+    else:
+        jac = problem.jacobians
+        cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
+        p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
     # Assignments are ordered by their cost above the cheapest usable grades
     # (AllocationProblem.usable_floors; a grade below its floor never passes), a sum of
     # terms each rounded relative to itself: a fixed cost per component (1e12
@@ -76,12 +87,23 @@ def all_optima(problem: AllocationProblem) -> list[dict[str, int]]:
     return [problem.grades_of(row) for c, t, row in found if c <= best + max(t, best_tie)]
 
 
-def brute_force(problem: AllocationProblem) -> AllocationResult | None:
+def brute_force(problem: AllocationProblem, *, blocks: bool = False) -> AllocationResult | None:
     """The least-cost assignment meeting the target, by trying every assignment.
 
     Ties (costs equal to within ``1e-12``, relative as in :func:`all_optima`) are broken
     explicitly: the highest smallest-probability wins, then the lexicographically
     first grade indices. Other optima may exist; ``all_optima`` lists them.
+
+    Parameters
+    ----------
+    problem
+        The allocation problem.
+    blocks
+        Assemble the covariances from the problem's blocks ``J D_jg Jᵀ``, bit for bit as
+        :meth:`AllocationProblem.probabilities` and every search does, instead of from the
+        full variance vector (the default: an oracle independent of that machinery). The
+        two can judge differently only an assignment whose probability is the target to
+        within rounding.
 
     Returns
     -------
@@ -93,7 +115,7 @@ def brute_force(problem: AllocationProblem) -> AllocationResult | None:
     best_cost, best_tie, best_p, best_idx, best_probs = np.inf, 0.0, -np.inf, None, None
     floors = problem.usable_floors()
     for idx in enumerate_assignments(problem):
-        cost, tie, p = _evaluate(problem, idx, floors)  # cost above the floors
+        cost, tie, p = _evaluate(problem, idx, floors, blocks)  # cost above the floors
         pmin = problem.combine(p).min(axis=1)
         ok = pmin >= problem.target
         if not ok.any():

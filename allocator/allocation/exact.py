@@ -640,7 +640,8 @@ def _route(problem: AllocationProblem, use_highspy: bool, *, solver: str, time_l
         # Enumeration in batches is itself a proof and beats any master at this size.
         from allocator.allocation.bruteforce import brute_force
 
-        found = brute_force(problem)
+        # The blocks, as every other route: a target met to the last bit is met alike.
+        found = brute_force(problem, blocks=True)
         if found is not None:
             return found
     dense = method == "auto" and _prefer_lattice(problem, pool)
