@@ -451,3 +451,11 @@ def test_a_signal_whose_exception_was_dropped_ends_the_run_at_the_next_step() ->
         with pytest.raises(KeyboardInterrupt):
             Progress(False)("next step")
         Progress(False)("and only once")
+
+
+def test_sweep_tasks_write_progress_only_when_progress_is_on(capsys: pytest.CaptureFixture) -> None:
+    argv = ["sweep", "vmc_3axis", "--targets", "0.6", "--radii", "0.05"]
+    assert main([*argv, "--quiet"]) == 0
+    assert capsys.readouterr().err == ""  # a pipe, and --quiet: no task lines
+    assert main([*argv, "--progress"]) == 0
+    assert "sweep allocations: 1/1 done" in capsys.readouterr().err

@@ -122,7 +122,7 @@ def test_cli_simulate_on_a_running_scheduler_equals_the_single_process(dask_clie
     single = json.loads(capsys.readouterr().out)
     address = dask_client.scheduler.address
     assert address.startswith("tcp://")
-    assert main(args + ["--scheduler", address]) == 0
+    assert main(args + ["--scheduler", address, "--progress"]) == 0  # stderr is a pipe here
     captured = capsys.readouterr()
     on_cluster = json.loads(captured.out)
     assert on_cluster["mc"]["hits"] == single["mc"]["hits"] and on_cluster["p"] == single["p"]
@@ -130,7 +130,7 @@ def test_cli_simulate_on_a_running_scheduler_equals_the_single_process(dask_clie
     assert "monte carlo tasks: 1/1 done" in captured.err
 
 
-def test_the_embedded_local_cluster_has_the_stated_shape() -> None:
+def test_the_embedded_local_cluster_has_the_stated_shape(capfd) -> None:
     with cluster.connect("local") as client:
         workers = client.scheduler_info()["workers"].values()
         assert len(workers) == cluster.LOCAL_WORKERS
@@ -138,6 +138,13 @@ def test_the_embedded_local_cluster_has_the_stated_shape() -> None:
         # Separate processes: each worker reports its own pid.
         pids = client.run(os.getpid)
         assert len(set(pids.values())) == cluster.LOCAL_WORKERS and os.getpid() not in pids.values()
+        capfd.readouterr()
+        # A failing task is the client's exception; the workers (whose stderr is this
+        # process's) keep their tracebacks to themselves.
+        with pytest.raises(ValueError):
+            client.submit(int, "not a number").result()
+        time.sleep(0.5)
+    assert "Traceback" not in capfd.readouterr().err
 
 
 def test_without_dask_the_command_runs_in_process_and_says_so_once(monkeypatch, capsys) -> None:
@@ -182,7 +189,7 @@ def test_cli_pareto_on_a_running_scheduler_has_the_in_process_front(dask_client,
     args = ["pareto", "vmc_3axis", "--targets", "0.6,0.8,0.97", "--json"]
     assert main(args) == 0
     local = json.loads(capsys.readouterr().out)
-    assert main(args + ["--scheduler", dask_client.scheduler.address]) == 0
+    assert main(args + ["--scheduler", dask_client.scheduler.address, "--progress"]) == 0
     captured = capsys.readouterr()
     remote = json.loads(captured.out)
     assert [p["cost"] for p in remote["front"]] == pytest.approx([p["cost"] for p in local["front"]], rel=1e-12)

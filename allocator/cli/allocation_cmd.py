@@ -259,7 +259,8 @@ def _front(args, machine, problem, constraints, targets, theta):
         with distributed.connect(args.scheduler) as client:
             if client is not None:
                 return distributed.pareto_front(machine, constraints, targets, radius=args.radius, angle_limit=theta,
-                                                solver=args.solver, time_limit=args.time_limit, client=client)
+                                                solver=args.solver, time_limit=args.time_limit, client=client,
+                                                progress=args.progress_line.enabled)
     return pareto_front(problem, targets, solver=args.solver, time_limit=args.time_limit, progress=args.progress_line.search("pareto"))
 
 

@@ -50,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
         with distributed.connect(args.scheduler) as client:
             cert, cluster = distributed.certify_stations(machine, grades, radius=args.radius, target=args.target,
                                                          stations=args.station, gap=args.gap,
-                                                         max_boxes=args.max_boxes, client=client)
+                                                         max_boxes=args.max_boxes, client=client,
+                                                         progress=args.progress_line.enabled)
     pose = ", ".join(f"{k}={v:.6g}" for k, v in cert.worst_pose.items())
     head = {
         "certified": f"certified: P(e_v <= {args.radius:g} mm) >= {cert.lower_bound:.6f} >= target {args.target:g} "

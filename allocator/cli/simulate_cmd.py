@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
             with distributed.connect(scheduler) as client:
                 est, info = distributed.simulate_mc(machine, grades, station=station, pose=pose, radius=args.radius,
                                                     samples=args.samples, seed=args.seed,
-                                                    distribution=args.distribution, client=client)
+                                                    distribution=args.distribution, client=client,
+                                                    progress=args.progress_line.enabled)
             data["cluster"] = info
         else:
             est = montecarlo.simulate(machine, grades, station=station, pose=pose, radius=args.radius,

@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     schemes = [s.strip() for s in args.schemes.split(",") if s.strip()] if args.schemes else None
     with distributed.connect(args.scheduler) as client:
         result = sweep.sweep(machine, targets, radii, cost_scales=variants, schemes=schemes, client=client,
-                             robust=args.robust, solver=args.solver, time_limit=args.time_limit)
+                             robust=args.robust, solver=args.solver, time_limit=args.time_limit,
+                             progress=args.progress_line.enabled)
     info = result.info
     lines = [f"least cost over {len(targets)} targets x {len(radii)} radii x {len(info['cost_scales'])} cost "
              f"assumption(s): {info['tasks']} allocations, {info['workers']} worker(s) ({info['scheduler']}), "

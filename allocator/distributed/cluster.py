@@ -73,7 +73,9 @@ def connect(scheduler: str | None, *, n_workers: int = LOCAL_WORKERS) -> Iterato
     if scheduler == "local":
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                dashboard_address=":0", worker_dashboard_address=None,
-                               silence_logs=logging.ERROR)
+                               # A task's error comes back as the client's exception, one line
+                               # from the command; the worker's own log of it would be a traceback.
+                               silence_logs=logging.CRITICAL)
         try:
             with Client(cluster) as client:
                 yield client
