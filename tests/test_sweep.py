@@ -69,7 +69,7 @@ def test_cost_assumptions_scale_the_named_components_only(vmc) -> None:
             assert design.component_cost(machine.components[name], g) == pytest.approx(
                 factor * design.component_cost(comp, g), rel=1e-15)
     assert sweep.scaled_machine(vmc, sweep.BASELINE) is vmc
-    for bad, what in [("spindle=2", "unknown component"), ("z axis=-1", "positive factor"),
+    for bad, what in [("spindle=2", "unknown component"), ("z axis=-1", "factor within"), ("z axis=nan", "factor within"),
                       ("z axis", "COMPONENT=FACTOR"), ("", "COMPONENT=FACTOR")]:
         with pytest.raises(AllocatorError, match=what):
             sweep.parse_cost_scale(bad, vmc)
@@ -119,6 +119,11 @@ def test_a_machine_written_here_through_the_cli(tmp_path: Path, capsys) -> None:
     (["--cost-scale", "nothing=2"], "--cost-scale: unknown component"),
     (["--radii", "0.05,abc"], "--radii"),
     (["--radii", "-0.05"], "--radii"),
+    (["--radii", "1e300"], "--radii: found 1e+300; allowed: a comma-separated list of lengths in mm, each > 0 and <= 1e+06"),
+    (["--radii", "nan"], "--radii: found nan"),
+    (["--radii", ","], "--radii: found ','"),
+    (["--cost-scale", "x axis=1e308"], "--cost-scale: x axis = '1e308'; allowed: COMPONENT=FACTOR pairs separated by ';' "
+                                       "with a factor within [1e-06, 1e+06]"),
     (["--targets", "0.5:1.2:3"], "--targets"),
     (["--schemes", "nosuch"], "--schemes: unknown scheme"),
     (["--scheduler", "nowhere"], "--scheduler"),

@@ -33,11 +33,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _radii(text: str) -> list[float]:
     from ..errors import AllocatorError
+    from .parser import BOUNDS
 
+    low, high = BOUNDS["--radius"][:2]
+    allowed = f"allowed: a comma-separated list of lengths in mm, each > {low:g} and <= {high:g} (as --radius)"
     try:
         values = [float(r) for r in text.split(",") if r.strip()]
     except ValueError:
-        raise AllocatorError(f"--radii: found {text!r}; allowed: a comma-separated list of lengths in mm") from None
+        raise AllocatorError(f"--radii: found {text!r}; {allowed}") from None
+    for r in values:
+        if not low < r <= high:  # NaN fails too
+            raise AllocatorError(f"--radii: found {r:g}; {allowed}")
+    if not values:
+        raise AllocatorError(f"--radii: found {text!r}; {allowed}")
     return values
 
 

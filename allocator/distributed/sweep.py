@@ -43,10 +43,15 @@ class CostVariant:
 BASELINE = CostVariant()
 
 
+# A cost assumption scales a component's costs by a factor in this range: beyond it a cost
+# of 1e4 had become inf (1e308) and failed only after the first allocations had run.
+_FACTOR_MIN, _FACTOR_MAX = 1e-6, 1e6
+
+
 def parse_cost_scale(text: str, machine: Machine) -> CostVariant:
     """``"COMPONENT=FACTOR[;COMPONENT=FACTOR…]"`` → a :class:`CostVariant` (names checked)."""
-    allowed = ("allowed: COMPONENT=FACTOR pairs separated by ';' with a positive factor, components: "
-               + ", ".join(machine.components))
+    allowed = (f"allowed: COMPONENT=FACTOR pairs separated by ';' with a factor within [{_FACTOR_MIN:g}, "
+               f"{_FACTOR_MAX:g}], components: " + ", ".join(machine.components))
     factors: dict[str, float] = {}
     for part in filter(None, (p.strip() for p in str(text).split(";"))):
         name, sep, value = part.rpartition("=")
@@ -59,7 +64,7 @@ def parse_cost_scale(text: str, machine: Machine) -> CostVariant:
             raise AllocatorError(f"--cost-scale: found {part!r}; {allowed}") from None
         if name not in machine.components:
             raise AllocatorError(f"--cost-scale: unknown component {name!r}; {allowed}")
-        if not (math.isfinite(factor) and factor > 0):
+        if not _FACTOR_MIN <= factor <= _FACTOR_MAX:  # NaN fails too
             raise AllocatorError(f"--cost-scale: {name} = {value!r}; {allowed}")
         factors[name] = factor
     if not factors:
