@@ -204,7 +204,7 @@ def test_integers_may_be_written_1e6_or_with_underscores() -> None:
 BAD_ARGV = [
     # (argv, words the one line must hold)
     (["simulate", "shoe_last", "--samples", "1.5e0"], ["--samples", "1.5e0", "integer"]),
-    (["simulate", "shoe_last", "--samples", "100000000000000000000"], ["--samples", "<= 1e+09"]),
+    (["simulate", "shoe_last", "--samples", "100000000000000000000"], ["--samples", "<= 1000000000"]),
     (["simulate", "shoe_last", "--samples", "-3"], ["--samples", "-3"]),
     (["simulate", "shoe_last", "--method", "montecarlo"], ["simulate", "--method", "montecarlo", "exact, mc"]),
     (["simulate", "shoe_last", "--method", "exakt"], ["did you mean 'exact'"]),
@@ -459,3 +459,12 @@ def test_sweep_tasks_write_progress_only_when_progress_is_on(capsys: pytest.Capt
     assert capsys.readouterr().err == ""  # a pipe, and --quiet: no task lines
     assert main([*argv, "--progress"]) == 0
     assert "sweep allocations: 1/1 done" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "allowed"), [
+    (["allocate", "vmc_3axis", "--target", "1"], "a number > 0 and <= 0.999999999"),
+    (["simulate", "vmc_3axis", "--seed", "1e18"], "<= 9223372036854775807 (e.g. 1000000, 1_000_000 or 1e6; e-notation up to 2^53)"),
+])
+def test_bounds_are_quoted_as_they_are_applied(capsys: pytest.CaptureFixture, argv: list[str], allowed: str) -> None:
+    # The value found is refused, so the bound quoted must exclude it too.
+    assert allowed in one_line(capsys, argv)

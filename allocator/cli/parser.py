@@ -102,10 +102,12 @@ class Parser(argparse.ArgumentParser):
         if action.type in (int, float) and name in BOUNDS:
             low, high, open_low, what = BOUNDS[name]
             kind = "an integer" if action.type is int else "a number"
-            return f"{what}, {kind} {'>' if open_low else '>='} {low:g} and <= {high:g}" + (
-                " (e.g. 1000000, 1_000_000 or 1e6)" if action.type is int else "")
+            # Ten digits, not %g: the target's bound 1 − 1e-9 had read "<= 1", and 1 is refused.
+            show = (lambda v: f"{int(v)}") if action.type is int else (lambda v: f"{v:.10g}")
+            return f"{what}, {kind} {'>' if open_low else '>='} {show(low)} and <= {show(high)}" + (
+                " (e.g. 1000000, 1_000_000 or 1e6; e-notation up to 2^53)" if action.type is int else "")
         if action.type is int:
-            return f"an integer within ±{MAX_INT:g} (e.g. 1000000, 1_000_000 or 1e6)"
+            return f"an integer within ±{MAX_INT:g} (e.g. 1000000, 1_000_000 or 1e6; e-notation up to 2^53)"
         if action.type is float:
             return f"a finite number within ±{MAX_FLOAT:g}"
         return _help_clause(action)

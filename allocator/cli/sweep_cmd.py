@@ -36,7 +36,7 @@ def _radii(text: str) -> list[float]:
     from .parser import BOUNDS
 
     low, high = BOUNDS["--radius"][:2]
-    allowed = f"allowed: a comma-separated list of lengths in mm, each > {low:g} and <= {high:g} (as --radius)"
+    allowed = f"allowed: a comma-separated list of lengths in mm, each > {low:.10g} and <= {high:.10g} (as --radius)"
     try:
         values = [float(r) for r in text.split(",") if r.strip()]
     except ValueError:
