@@ -23,7 +23,7 @@ import pytest
 from allocator.cli import build_parser, main
 from allocator.errors import ModelError
 from allocator.model import builtin_models, load_model, machine_from_dict
-from allocator.report.io import StagedFolder, signals_deferred
+from allocator.report.io import OutputFolderError, StagedFolder, signals_deferred
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE = "z=350,x=-150,c=198"
@@ -468,3 +468,19 @@ def test_sweep_tasks_write_progress_only_when_progress_is_on(capsys: pytest.Capt
 def test_bounds_are_quoted_as_they_are_applied(capsys: pytest.CaptureFixture, argv: list[str], allowed: str) -> None:
     # The value found is refused, so the bound quoted must exclude it too.
     assert allowed in one_line(capsys, argv)
+
+
+def test_a_move_that_fails_half_way_puts_back_the_files_moved_before_it(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    (out / "b.png").mkdir(parents=True)  # a folder where the new file must go
+    (out / "a.png").write_bytes(b"old a")
+    (out / "c.png").write_bytes(b"old c")
+    before = snapshot(out)
+    with pytest.raises(OutputFolderError, match=r"cannot be written \(.*: '.*out/b.png'\)"):
+        with StagedFolder(out) as stage:
+            for name in ("a.png", "b.png", "c.png", "new/d.png"):
+                (stage / name).parent.mkdir(parents=True, exist_ok=True)
+                (stage / name).write_bytes(b"new")
+    # a.png moved in before b.png failed: it is the old one again, and new/ is gone.
+    assert snapshot(out) == before and not (out / "new").exists() and staging_leftovers(out) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

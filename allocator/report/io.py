@@ -127,8 +127,9 @@ class StagedFolder:
     normally a new ``out`` is the staging folder renamed, in one step; an existing ``out``
     receives every new file by an atomic rename, ``last`` (the report) last, with
     interrupts held back until the moves are done; files of ``out`` the run did not write
-    are left alone. When the block raises (an error, Ctrl-C, SIGTERM) the staging folder
-    is removed and ``out`` is exactly as it was.
+    are left alone, and when a move fails the files moved before it are put back. When the
+    block raises (an error, Ctrl-C, SIGTERM) the staging folder is removed and ``out`` is
+    exactly as it was.
 
     Raises
     ------
@@ -167,9 +168,19 @@ class StagedFolder:
                 with signals_deferred():
                     self._commit()
         except OSError as exc:
-            raise self._fail(f"cannot be written ({exc.strerror or exc})") from None
+            raise self._fail(f"cannot be written ({exc.strerror or exc}{self._where(exc)})") from None
         finally:
             shutil.rmtree(self.path, ignore_errors=True)
+
+    def _where(self, exc: OSError) -> str:
+        """``": <path>"`` of the failed write, as a path in ``out`` rather than in the stage."""
+        name = getattr(exc, "filename2", None) or exc.filename
+        if not name:
+            return ""
+        path = Path(os.fsdecode(name))
+        if self.path is not None and path.is_relative_to(self.path):
+            path = self.out / path.relative_to(self.path)
+        return f": {str(path)!r}"
 
     def _commit(self) -> None:
         assert self.path is not None
@@ -185,7 +196,38 @@ class StagedFolder:
             os.rename(self.path, self.out)
             return
         files.sort(key=lambda p: p.name == self.last)
-        for src in files:
-            dst = self.out / src.relative_to(self.path)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
+        # Each file moves in by one atomic rename; the file it replaces is kept (a hard link,
+        # or a copy) until every move has succeeded, so that a move that fails half-way (a
+        # folder where a file should go, a full disk) puts back the files moved before it.
+        keep = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.previous-", dir=self.path.parent))
+        done: list[tuple[Path, Path | None]] = []
+        made: list[Path] = []
+        try:
+            for i, src in enumerate(files):
+                dst = self.out / src.relative_to(self.path)
+                for d in reversed([dst.parent, *dst.parent.parents]):
+                    if not d.exists() and d.is_relative_to(self.out):
+                        d.mkdir()
+                        made.append(d)
+                old = None
+                if dst.is_file() and not dst.is_symlink():
+                    old = keep / str(i)
+                    try:
+                        os.link(dst, old)
+                    except OSError:
+                        shutil.copy2(dst, old)
+                done.append((dst, old))
+                os.replace(src, dst)
+        except OSError:
+            for dst, old in reversed(done):
+                with contextlib.suppress(OSError):
+                    if old is not None:
+                        os.replace(old, dst)
+                    elif dst.is_file() or dst.is_symlink():
+                        dst.unlink()
+            for d in reversed(made):
+                with contextlib.suppress(OSError):
+                    d.rmdir()
+            raise
+        finally:
+            shutil.rmtree(keep, ignore_errors=True)
