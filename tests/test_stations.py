@@ -52,7 +52,7 @@ def test_a_numeric_name_wins_over_the_index() -> None:
     assert machine.station("1").name == "2"  # no station is named "1": the first one
 
 
-@pytest.mark.parametrize("bad", [0, 3, "3", "nope", -1])
+@pytest.mark.parametrize("bad", [0, 3, "3", "nope", -1, "\u00b2", "\u0661", "9" * 5000])
 def test_unknown_station_names_what_is_allowed(bad) -> None:
     with pytest.raises(AllocatorError, match=r"station: found .*allowed: a station name \(2, cut\) or a 1-based index 1\.\.2"):
         _machine().station(bad)
@@ -68,3 +68,11 @@ def test_cli_station_by_index_on_named_stations(capsys) -> None:
     by_name = json.loads(capsys.readouterr().out)
     assert code == code2 == 0
     assert by_index["error"] == by_name["error"]
+
+
+def test_cli_station_superscript_digit_is_one_line(capsys) -> None:
+    # '²'.isdigit() is True but int('²') fails: only ASCII digits are an index.
+    code = main(["analyze", "vmc_3axis", "--station", "\u00b2", "--pose", "x=100,y=100,z=-100"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert len(err.splitlines()) == 1 and err.startswith("allocator: error: vmc_3axis: station: found '\u00b2'"), err

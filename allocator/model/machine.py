@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import fnmatch
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
@@ -246,7 +247,7 @@ class Machine:
     def station(self, station: str | int | Station) -> Station:
         """Look a station up by name, by 1-based index, or pass one through.
 
-        An int is an index. A string is a name first, then (if it is a digit string) an
+        An int is an index. A string is a name first, then (if it is ASCII digits) an
         index: a station named ``"2"`` is found by that name even when it is not the second.
         """
         from ..errors import AllocatorError, did_you_mean
@@ -261,7 +262,9 @@ class Machine:
         index: int | None = None
         if isinstance(station, (int, np.integer)) and not isinstance(station, bool):
             index = int(station)
-        elif isinstance(station, str) and station.strip().isdigit():
+        elif isinstance(station, str) and re.fullmatch(r"[0-9]{1,18}", station.strip()):
+            # ASCII digits only: str.isdigit() also passes '²', which int() refuses, and
+            # int() refuses strings past 4300 digits; no machine has 10^18 stations.
             index = int(station.strip())
         if index is not None and 1 <= index <= len(self.stations):
             return self.stations[index - 1]
