@@ -123,6 +123,8 @@ def test_factory_table_accepts_string_grade_keys_from_toml() -> None:
     [
         ({"model": "quadratic", "a": 1.0}, "model"),
         ({"a": 1.0, "b": 2.0}, "model"),
+        ({"model": ["reciprocal"], "a": 1.0, "b": 2.0}, "model"),
+        ({"model": {"x": 1}, "a": 1.0, "b": 2.0}, "model"),
         ({"model": "spotts", "a": 1.0}, "b"),
         ({"model": "spotts", "a": 1.0, "b": 2.0, "k": 2.0}, "k"),
         ({"model": "exponential", "a": 1.0, "b": -2.0}, "b"),

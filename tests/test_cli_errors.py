@@ -185,6 +185,16 @@ def test_cost_table_keys_are_exact_integers_covering_the_range(tmp_path: Path, m
     assert f"grade(s) {hi}" in str(exc.value) and f"{lo}..{hi}" in str(exc.value)
 
 
+@pytest.mark.parametrize("model_value", ['["reciprocal"]', '{ x = 1 }'])
+def test_cost_model_that_is_not_a_name_is_one_line(capsys: pytest.CaptureFixture, tmp_path: Path,
+                                                   model_value: str) -> None:
+    text = COST_LINE.sub(f"cost = {{ model = {model_value}, a = 1000.0, b = 20000.0 }}", model_text("shoe_last"), count=1)
+    path = write(tmp_path, text)
+    line = one_line(capsys, ["check", str(path)])
+    assert str(path) in line and ".cost: model: found " in line
+    assert "allowed: table | reciprocal_power | reciprocal | spotts | exponential" in line
+
+
 def test_one_grade_spelled_twice_is_refused(shoe_last_dict: dict) -> None:
     comp = next(iter(shoe_last_dict["components"].values()))
     lo, hi = comp["grades"]

@@ -298,7 +298,8 @@ def cost_model_from_dict(d: Mapping[str, Any], *, where: str) -> CostModel:
     if not isinstance(d, Mapping):
         raise ModelError(where, "model", d, "a table with a 'model' key")
     kind = d.get("model")
-    if kind not in _PARAMS:
+    # A TOML list or table here is unhashable: test the type before the name lookup.
+    if not isinstance(kind, str) or kind not in _PARAMS:
         raise ModelError(where, "model", kind, " | ".join(_PARAMS))
     expected = _PARAMS[kind]
     given = set(d) - {"model"}
