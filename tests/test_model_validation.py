@@ -79,6 +79,12 @@ def _drop_pattern(component: str, i: int, pattern: str) -> Edit:
     return lambda d: _rule(d, component, i)["parameters"].remove(pattern)
 
 
+def _add_idle_station(d: dict[str, Any]) -> None:
+    # A probe fixed on b1 without errors: the station b1 -> probe has no parameter at all.
+    d["bodies"]["probe"] = {"parent": "b1", "joint": "fixed", "translation": [10.0, 0.0, 0.0]}
+    d["stations"].append({"name": "idle", "part": "b1", "tool": "probe"})
+
+
 CASES: list[tuple[str, Edit, str, list[str]]] = [
     ("missing_key", _delete(["machine", "base"]), "machine.base", ["missing key", "required"]),
     ("missing_section", _delete(["budget"]), "budget", ["missing key"]),
@@ -114,6 +120,8 @@ CASES: list[tuple[str, Edit, str, list[str]]] = [
      ["'ground'", "disconnected"]),
     ("station_unknown_body", _set(["stations", 2, "tool"], "t9"), "stations[2].tool",
      ["'t9'", "'t3'", "one of"]),
+    ("station_without_parameters", _add_idle_station, "stations[6]",
+     ["station 'idle'", "no error parameters along its chain b1 -> probe", "at least one error parameter between part and tool"]),
     ("pattern_matches_nothing", _append_pattern("cutter support", 0, "a2-q?.pos.ez"),
      "components.cutter support.governs[0].parameters", ["'a2-q?.pos.ez'", "matching at least one"]),
     ("governed_twice", _append_pattern("x guide rail", 0, "o-a1.pos.ex"),

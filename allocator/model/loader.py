@@ -254,8 +254,16 @@ def _stations(top: Reader, machine: Machine) -> tuple[Station, ...]:
         if any(o.name == name for o in out):
             raise s.fail("name", name, "a name not used by another station")
         tool_axis = _unit(s.vector("tool_axis", 3, limit=DIRECTION_LIMIT), s, "tool_axis") if s.has("tool_axis") else (0.0, 0.0, 1.0)
-        out.append(Station(name, part, tool, s.vector("tool_point", 3, (0.0, 0.0, 0.0), unit="mm"),
-                           s.string("description", ""), tool_axis))
+        station = Station(name, part, tool, s.vector("tool_point", 3, (0.0, 0.0, 0.0), unit="mm"),
+                          s.string("description", ""), tool_axis)
+        # Without a parameter between part and tool the station's error is identically
+        # zero: its Jacobian is empty and every analysis of it would divide by nothing.
+        if not any(j.parameter_names() for side in machine.chain(station) for j in side):
+            raise ModelError(
+                s.file, s.key, f"station {name!r}: no error parameters along its chain {part} -> {tool}",
+                "at least one error parameter between part and tool (an errors table on a joint of the chain)",
+            )
+        out.append(station)
     if not out:
         raise top.fail("stations", [], "at least one [[stations]] entry")
     return tuple(out)
