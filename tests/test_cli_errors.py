@@ -195,6 +195,36 @@ def test_cost_model_that_is_not_a_name_is_one_line(capsys: pytest.CaptureFixture
     assert "allowed: table | reciprocal_power | reciprocal | spotts | exponential" in line
 
 
+def test_a_directory_or_an_oversized_file_is_not_a_model(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    from allocator.model.loader import MODEL_SIZE_LIMIT
+
+    line = one_line(capsys, ["check", str(tmp_path)])
+    assert line.endswith(f"{tmp_path}: (file): found 'a directory'; allowed: a regular file"), line
+    big = write(tmp_path, model_text("shoe_last") + "#" * MODEL_SIZE_LIMIT)
+    line = one_line(capsys, ["check", str(big)])
+    assert f"more than {MODEL_SIZE_LIMIT} bytes" in line and "16 MiB" in line, line
+
+
+def _limited_memory() -> None:
+    import resource
+
+    # Reading /dev/zero without a bound must end in a MemoryError here, not take the machine.
+    resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo") or not os.path.exists("/dev/zero"), reason="needs a FIFO and /dev/zero")
+def test_a_fifo_or_a_device_is_refused_without_reading_it(tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    link = tmp_path / "zero.toml"
+    link.symlink_to("/dev/zero")  # symlinks are followed: what counts is the file they name
+    for path, kind in ((fifo, "a FIFO"), (link, "a character device"), (Path("/dev/zero"), "a character device")):
+        proc = subprocess.run([sys.executable, "-m", "allocator", "check", str(path)], env=subprocess_env(),
+                              capture_output=True, text=True, timeout=120, preexec_fn=_limited_memory)
+        assert proc.returncode == 2, (path, proc.returncode, proc.stderr[-500:])
+        assert proc.stderr.splitlines() == [f"allocator: error: {path}: (file): found {kind!r}; allowed: a regular file"]
+
+
 def test_one_grade_spelled_twice_is_refused(shoe_last_dict: dict) -> None:
     comp = next(iter(shoe_last_dict["components"].values()))
     lo, hi = comp["grades"]

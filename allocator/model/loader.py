@@ -8,7 +8,9 @@ and what is allowed; unknown keys are errors.
 from __future__ import annotations
 
 import math
+import os
 import re
+import stat
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -89,10 +91,7 @@ def load_model(path: str | Path) -> Machine:
         One line naming the file, the key, what was found and what is allowed.
     """
     file = resolve_model_path(path)
-    try:
-        raw = file.read_bytes()
-    except OSError as exc:
-        raise ModelError(str(file), "(file)", exc.strerror or str(exc), "a readable TOML file") from None
+    raw = read_model_bytes(file)
     text = decode_model_text(raw, str(file))
     try:
         data = tomllib.loads(text)
@@ -101,6 +100,40 @@ def load_model(path: str | Path) -> Machine:
     except RecursionError:
         raise ModelError(str(file), "(syntax)", "arrays or tables nested too deeply", "valid TOML") from None
     return machine_from_dict(data, source=str(file))
+
+
+MODEL_SIZE_LIMIT = 16 * 2**20
+"""Most bytes of a model file (16 MiB): the shipped models are a few kB, and a TOML
+document that large is a wrong path, not a machine."""
+
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def read_model_bytes(file: Path) -> bytes:
+    """The bytes of a model file: a regular file (symlinks followed) of at most :data:`MODEL_SIZE_LIMIT` bytes.
+
+    The file is opened non-blocking and checked on the open descriptor: a FIFO would block
+    the open (and then the read) for ever, and ``/dev/zero`` would be read without end.
+    """
+    limit = f"a regular file of at most {MODEL_SIZE_LIMIT} bytes (16 MiB)"
+    try:
+        fd = os.open(file, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise ModelError(str(file), "(file)", exc.strerror or str(exc), "a readable TOML file") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = next((what for test, what in _FILE_KINDS if test(mode)), "not a regular file")
+        raise ModelError(str(file), "(file)", kind, "a regular file")
+    with os.fdopen(fd, "rb") as handle:
+        try:
+            raw = handle.read(MODEL_SIZE_LIMIT + 1)
+        except OSError as exc:
+            raise ModelError(str(file), "(file)", exc.strerror or str(exc), "a readable TOML file") from None
+    if len(raw) > MODEL_SIZE_LIMIT:
+        raise ModelError(str(file), "(file)", f"more than {MODEL_SIZE_LIMIT} bytes", limit)
+    return raw
 
 
 def decode_model_text(raw: bytes, file: str) -> str:
