@@ -81,12 +81,22 @@ def test_angle_units(text, rad):
 
 
 @pytest.mark.parametrize("command", ["simulate", "allocate", "pareto"])
-@pytest.mark.parametrize("text", ["20", "-3urad", "0deg", "urad", "5 furlongs", "1e999rad"])
+@pytest.mark.parametrize("text", ["20", "-3urad", "0deg", "urad", "5 furlongs", "1e999rad", "1e-300rad", "1e-7urad"])
 def test_bare_or_bad_angle_is_one_line_and_exit_2(capsys, command, text):
     rc, out, err = run(capsys, command, "shoe_last", f"--angle-limit={text}")
     assert rc == 2 and out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "--angle-limit" in lines[0] and repr(text) in lines[0] and "urad" in lines[0]
+
+
+def test_the_smallest_angle_limit_is_a_picoradian(capsys):
+    assert parse_angle("1e-12rad") == 1e-12 and parse_angle("1e-6urad") == pytest.approx(1e-12, rel=1e-15)
+    # Far below the floor the tilt probability's eigen-solver failed with a traceback.
+    rc, out, err = run(capsys, "allocate", "vmc_3axis", "--angle-limit", "1e-300rad", "--samples", "0")
+    assert rc == 2 and err.strip().splitlines() == [
+        "allocator: error: --angle-limit: found '1e-300rad'; allowed: an angle from 1e-12 rad up to pi rad with its "
+        "unit, e.g. 20urad, 0.02mrad, 5arcsec, 0.001deg or 1e-5rad (units: rad, mrad, urad, µrad, deg, arcmin, arcsec)"
+    ]
 
 
 # -- analyze ----------------------------------------------------------------------------

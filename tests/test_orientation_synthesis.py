@@ -208,9 +208,16 @@ def test_joint_critical_pose_is_the_grid_minimum_or_better(swivel, two_rotary):
             assert val["p_joint_bound"] >= crit.joint_bound - 1e-6
 
 
-@pytest.mark.parametrize("bad", [0.0, -1e-6, float("nan"), float("inf"), "20urad", True])
+@pytest.mark.parametrize("bad", [0.0, -1e-6, float("nan"), float("inf"), "20urad", True, 1e-300, 9.9e-13])
 def test_bad_angle_limit_is_one_line(swivel, bad):
     with pytest.raises(AllocatorError) as err:
         so.tilt_probability(swivel, "nominal", station=1, pose={"x": 0, "b": 0, "c": 0}, angle_limit=bad)
-    assert "\n" not in str(err.value) and "angle_limit" in str(err.value)
+    assert "\n" not in str(err.value) and "angle_limit" in str(err.value) and "at least 1e-12" in str(err.value)
+
+
+def test_an_angle_limit_below_the_floor_is_refused_by_allocate(swivel):
+    import allocator
+
+    with pytest.raises(AllocatorError, match=r"^angle_limit: found 1e-300; allowed: a finite angle in rad, at least 1e-12$"):
+        allocator.allocate(swivel, target=0.6, radius=0.05, angle_limit=1e-300, mc_samples=0)
 

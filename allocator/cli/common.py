@@ -23,6 +23,8 @@ DEFAULT_TARGET = 0.667
 """``allocator.report.study.DEFAULT_TARGET``."""
 DEFAULT_MARGIN = 0.02
 """``allocator.synthesis.importance.DEFAULT_MARGIN``."""
+ANGLE_LIMIT_FLOOR = 1e-12
+"""rad: ``allocator.synthesis.orientation.ANGLE_LIMIT_FLOOR``."""
 
 
 class UsageError(AllocatorError):
@@ -232,11 +234,12 @@ def parse_angle(text: str, option: str = "--angle-limit") -> float:
                 value = parse_float(number) / ANGLE_UNITS[unit]
             except (ValueError, OverflowError):
                 break
-            if 0 < value <= math.pi:
+            if ANGLE_LIMIT_FLOOR <= value <= math.pi:
                 return value
             break
     raise UsageError(
-        f"{option}: found {text!r}; allowed: a positive angle up to pi rad with its unit, e.g. 20urad, 0.02mrad, 5arcsec, "
+        f"{option}: found {text!r}; allowed: an angle from {ANGLE_LIMIT_FLOOR:g} rad up to pi rad with its unit, "
+        "e.g. 20urad, 0.02mrad, 5arcsec, "
         "0.001deg or 1e-5rad (units: " + ", ".join(ANGLE_UNITS) + ")"
     )
 

@@ -37,11 +37,18 @@ from allocator.synthesis.exact import (
 
 
 
+ANGLE_LIMIT_FLOOR = 1e-12
+"""rad: the smallest angle limit θ. No machine holds its tool axis to a picoradian, and far
+below it θ² underflows in the ball probability (near 1e-165 rad the eigen-solver fails)."""
+
+
 def check_angle_limit(angle_limit: float) -> float:
     """The limit θ on the tool-axis deviation as a float (rad); one clear line otherwise."""
     if isinstance(angle_limit, bool) or not isinstance(angle_limit, (int, float, np.floating, np.integer)) \
-            or not math.isfinite(float(angle_limit)) or angle_limit <= 0:
-        raise AllocatorError(f"angle_limit: found {angle_limit!r}; allowed: a positive angle in rad")
+            or not math.isfinite(float(angle_limit)) or angle_limit < ANGLE_LIMIT_FLOOR:
+        raise AllocatorError(
+            f"angle_limit: found {angle_limit!r}; allowed: a finite angle in rad, at least {ANGLE_LIMIT_FLOOR:g}"
+        )
     return float(angle_limit)
 
 
