@@ -171,12 +171,14 @@ def test_lazy_function_forwards_arguments() -> None:
 def test_option_defaults_written_in_the_cli_equal_the_library_constants() -> None:
     from allocator.cli import common
     from allocator.report import study
+    from allocator.analysis import designs
     from allocator.synthesis import exact, importance, orientation
 
     assert common.DEFAULT_RADIUS == exact.DEFAULT_RADIUS == study.DEFAULT_RADIUS
     assert common.DEFAULT_TARGET == study.DEFAULT_TARGET
     assert common.DEFAULT_MARGIN == importance.DEFAULT_MARGIN
     assert common.ANGLE_LIMIT_FLOOR == orientation.ANGLE_LIMIT_FLOOR
+    assert common.GRID_POSE_LIMIT == designs.MAX_POSES
 
 
 def test_every_lazily_exported_name_resolves_to_its_module() -> None:

@@ -228,6 +228,26 @@ def test_bad_inputs_raise(shoe_last: Machine) -> None:
         ws.error_map(shoe_last, 1, "z", "z")
 
 
+def test_a_grid_of_too_many_poses_is_refused_before_it_is_built(shoe_last: Machine) -> None:
+    import allocator
+    from allocator.analysis import designs
+    from allocator.analysis.sensitivity import workspace_sensitivity
+
+    # Each count is allowed, their product (10^12 poses, 7 TiB of mesh) is not.
+    many = r"^grid: found 1000000000000 poses \(z = 10000, x = 10000, c = 10000\); allowed: at most 2000000 poses in all"
+    with pytest.raises(AllocatorError, match=many):
+        ws.compare_stations(shoe_last, grid=10_000)
+    with pytest.raises(AllocatorError, match=many):
+        ws.max_error_pose(shoe_last, grid={"z": 10_000, "x": 10_000, "c": 10_000})
+    with pytest.raises(AllocatorError, match="at most 2000000 poses"):
+        allocator.critical_pose(shoe_last, "way2", grid=(np.int64(2**40),) * 3)  # no int64 wrap-round
+    with pytest.raises(AllocatorError, match="at most 2000000 poses"):
+        workspace_sensitivity(shoe_last, 1, nodes=200)
+    with pytest.raises(AllocatorError, match="Sobol points; allowed: 1 to 2000000"):
+        ws.compare_stations(shoe_last, grid=designs.PointDesign("sobol", {}, 2**40, 0))
+    assert designs.check_counts(shoe_last, (125, 125, 128)) == {"z": 125, "x": 125, "c": 128}  # exactly the limit
+
+
 def test_random_poses_never_exceed_the_maximum(shoe_last: Machine, shoe_max: ws.MaxErrorPose) -> None:
     rng = np.random.default_rng(11)
     q = random_poses(shoe_last, rng, 50_000)

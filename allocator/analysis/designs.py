@@ -23,6 +23,7 @@ Poses here are in model units (mm, degrees).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
@@ -34,6 +35,13 @@ if TYPE_CHECKING:
     from allocator.model.machine import Machine
 
 _FULL_CIRCLE_DEG = 360.0
+
+MAX_POSES = 2_000_000
+"""Most poses of one design (the product of a tensor grid's counts, or Sobol points). Every
+station is evaluated on all of them at once: on the shipped machines a critical-pose search
+takes 0.7–1.3 kB and 10–75 µs per pose and station (measured at 10^6 poses), so this is at
+most ~2.6 GB and ~2.5 minutes per station, while ``--grid 10000`` on three variables asked
+for 7 TiB."""
 
 def is_full_circle(machine: "Machine", variable: str) -> bool:
     """True for an angle variable whose range covers a whole turn (periodic)."""
@@ -98,6 +106,13 @@ def check_counts(machine: "Machine", grid: int | Sequence[int] | Mapping[str, in
     for n, c in zip(names, counts):
         if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < minimum:
             raise AllocatorError(f"{what}: {n} = {c!r}; allowed: an integer count >= {minimum}")
+    # Python integers: a product of numpy int64 counts could wrap round and pass.
+    total = math.prod(int(c) for c in counts)
+    if total > MAX_POSES:
+        given = ", ".join(f"{n} = {int(c)}" for n, c in zip(names, counts))
+        raise AllocatorError(
+            f"{what}: found {total} poses ({given}); allowed: at most {MAX_POSES} poses in all (the product of the counts)"
+        )
     return {n: int(c) for n, c in zip(names, counts)}
 
 
@@ -160,8 +175,8 @@ def resolve_design(machine: "Machine", grid: Any, default: PointDesign | None, w
         if grid.kind == "tensor":
             counts = check_counts(machine, grid.counts, what, minimum=minimum)
             return PointDesign("tensor", counts, int(np.prod(list(counts.values()))))
-        if grid.points < 1:
-            raise AllocatorError(f"{what}: {grid.points} Sobol points; allowed: at least 1")
+        if not 1 <= grid.points <= MAX_POSES:
+            raise AllocatorError(f"{what}: {grid.points} Sobol points; allowed: 1 to {MAX_POSES}")
         return grid
     if grid is None:
         if default is None:

@@ -83,6 +83,8 @@ def parse_grades(items: list[str] | None) -> dict[str, int]:
 
 GRID_LIMIT = 10_000
 """Most points per variable of a --grid (a tensor grid beyond this would not finish)."""
+GRID_POSE_LIMIT = 2_000_000
+"""Most poses of a --grid in all, the product of its counts: ``allocator.analysis.designs.MAX_POSES``."""
 
 
 def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | None:
@@ -102,6 +104,7 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
             raise UsageError(f"--grid: found {text!r}; {allowed}") from None
         if not 2 <= n <= GRID_LIMIT:
             raise UsageError(f"--grid: found {n}; {allowed}, at most {GRID_LIMIT}")
+        _check_grid_total(text, {name: n for name in names})
         return n
     counts: dict[str, int] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
@@ -120,7 +123,19 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
     missing = [n for n in names if n not in counts]
     if missing:
         raise UsageError(f"--grid: no count for {', '.join(missing)}; {allowed}")
+    _check_grid_total(text, counts)
     return counts
+
+
+def _check_grid_total(text: str, counts: Mapping[str, int]) -> None:
+    # Each count may be fine and their product still too many poses to hold in memory
+    # (10000 on three variables is 10^12 poses), so the total is refused before any is made.
+    total = math.prod(counts.values())
+    if total > GRID_POSE_LIMIT:
+        raise UsageError(
+            f"--grid: found {text!r}, {' x '.join(map(str, counts.values()))} = {total} poses; allowed: at most "
+            f"{GRID_POSE_LIMIT} poses in all (the product of the counts over {', '.join(counts)})"
+        )
 
 
 def load(args: argparse.Namespace) -> Machine:
