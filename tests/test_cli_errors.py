@@ -185,6 +185,46 @@ def test_cost_table_keys_are_exact_integers_covering_the_range(tmp_path: Path, m
     assert f"grade(s) {hi}" in str(exc.value) and f"{lo}..{hi}" in str(exc.value)
 
 
+@pytest.mark.parametrize("model_value", ['["reciprocal"]', '{ x = 1 }'])
+def test_cost_model_that_is_not_a_name_is_one_line(capsys: pytest.CaptureFixture, tmp_path: Path,
+                                                   model_value: str) -> None:
+    text = COST_LINE.sub(f"cost = {{ model = {model_value}, a = 1000.0, b = 20000.0 }}", model_text("shoe_last"), count=1)
+    path = write(tmp_path, text)
+    line = one_line(capsys, ["check", str(path)])
+    assert str(path) in line and ".cost: model: found " in line
+    assert "allowed: table | reciprocal_power | reciprocal | spotts | exponential" in line
+
+
+def test_a_directory_or_an_oversized_file_is_not_a_model(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    from allocator.model.loader import MODEL_SIZE_LIMIT
+
+    line = one_line(capsys, ["check", str(tmp_path)])
+    assert line.endswith(f"{tmp_path}: (file): found 'a directory'; allowed: a regular file"), line
+    big = write(tmp_path, model_text("shoe_last") + "#" * MODEL_SIZE_LIMIT)
+    line = one_line(capsys, ["check", str(big)])
+    assert f"more than {MODEL_SIZE_LIMIT} bytes" in line and "16 MiB" in line, line
+
+
+def _limited_memory() -> None:
+    import resource
+
+    # Reading /dev/zero without a bound must end in a MemoryError here, not take the machine.
+    resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo") or not os.path.exists("/dev/zero"), reason="needs a FIFO and /dev/zero")
+def test_a_fifo_or_a_device_is_refused_without_reading_it(tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    link = tmp_path / "zero.toml"
+    link.symlink_to("/dev/zero")  # symlinks are followed: what counts is the file they name
+    for path, kind in ((fifo, "a FIFO"), (link, "a character device"), (Path("/dev/zero"), "a character device")):
+        proc = subprocess.run([sys.executable, "-m", "allocator", "check", str(path)], env=subprocess_env(),
+                              capture_output=True, text=True, timeout=120, preexec_fn=_limited_memory)
+        assert proc.returncode == 2, (path, proc.returncode, proc.stderr[-500:])
+        assert proc.stderr.splitlines() == [f"allocator: error: {path}: (file): found {kind!r}; allowed: a regular file"]
+
+
 def test_one_grade_spelled_twice_is_refused(shoe_last_dict: dict) -> None:
     comp = next(iter(shoe_last_dict["components"].values()))
     lo, hi = comp["grades"]
@@ -228,6 +268,10 @@ BAD_ARGV = [
     (["analyze", "shoe_last", "--pose", "zz=350,x=-150,c=198"], ["zz", "did you mean 'z'"]),
     (["analyze", "shoe_last", "--out", "", "--pose", POSE], ["--out", "empty"]),
     (["analyze", "shoe_last", "--grid", "100000"], ["--grid", "100000"]),
+    (["analyze", "vmc_3axis", "--grid", "10000"],
+     ["--grid", "'10000'", "10000 x 10000 x 10000 = 1000000000000 poses", "at most 2000000 poses in all", "x, y, z"]),
+    (["allocate", "vmc_3axis", "--grid", "1000", "--samples", "0"], ["--grid", "1000000000 poses", "at most 2000000"]),
+    (["sensitivity", "shoe_last", "--grid", "z=2,x=1000,c=1001"], ["--grid", "2002000 poses", "at most 2000000"]),
     (["check", "shoe_lst"], ["shoe_lst", "did you mean 'shoe_last'"]),
     (["chek", "shoe_last"], ["chek", "did you mean 'check'"]),
     (["check"], ["check", "MODEL", "usage: allocator check"]),

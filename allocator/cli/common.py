@@ -23,6 +23,8 @@ DEFAULT_TARGET = 0.667
 """``allocator.report.study.DEFAULT_TARGET``."""
 DEFAULT_MARGIN = 0.02
 """``allocator.synthesis.importance.DEFAULT_MARGIN``."""
+ANGLE_LIMIT_FLOOR = 1e-12
+"""rad: ``allocator.synthesis.orientation.ANGLE_LIMIT_FLOOR``."""
 
 
 class UsageError(AllocatorError):
@@ -81,6 +83,8 @@ def parse_grades(items: list[str] | None) -> dict[str, int]:
 
 GRID_LIMIT = 10_000
 """Most points per variable of a --grid (a tensor grid beyond this would not finish)."""
+GRID_POSE_LIMIT = 2_000_000
+"""Most poses of a --grid in all, the product of its counts: ``allocator.analysis.designs.MAX_POSES``."""
 
 
 def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | None:
@@ -100,6 +104,7 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
             raise UsageError(f"--grid: found {text!r}; {allowed}") from None
         if not 2 <= n <= GRID_LIMIT:
             raise UsageError(f"--grid: found {n}; {allowed}, at most {GRID_LIMIT}")
+        _check_grid_total(text, {name: n for name in names})
         return n
     counts: dict[str, int] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
@@ -118,7 +123,19 @@ def parse_grid(text: str | None, machine: Machine) -> int | dict[str, int] | Non
     missing = [n for n in names if n not in counts]
     if missing:
         raise UsageError(f"--grid: no count for {', '.join(missing)}; {allowed}")
+    _check_grid_total(text, counts)
     return counts
+
+
+def _check_grid_total(text: str, counts: Mapping[str, int]) -> None:
+    # Each count may be fine and their product still too many poses to hold in memory
+    # (10000 on three variables is 10^12 poses), so the total is refused before any is made.
+    total = math.prod(counts.values())
+    if total > GRID_POSE_LIMIT:
+        raise UsageError(
+            f"--grid: found {text!r}, {' x '.join(map(str, counts.values()))} = {total} poses; allowed: at most "
+            f"{GRID_POSE_LIMIT} poses in all (the product of the counts over {', '.join(counts)})"
+        )
 
 
 def load(args: argparse.Namespace) -> Machine:
@@ -232,11 +249,12 @@ def parse_angle(text: str, option: str = "--angle-limit") -> float:
                 value = parse_float(number) / ANGLE_UNITS[unit]
             except (ValueError, OverflowError):
                 break
-            if 0 < value <= math.pi:
+            if ANGLE_LIMIT_FLOOR <= value <= math.pi:
                 return value
             break
     raise UsageError(
-        f"{option}: found {text!r}; allowed: a positive angle up to pi rad with its unit, e.g. 20urad, 0.02mrad, 5arcsec, "
+        f"{option}: found {text!r}; allowed: an angle from {ANGLE_LIMIT_FLOOR:g} rad up to pi rad with its unit, "
+        "e.g. 20urad, 0.02mrad, 5arcsec, "
         "0.001deg or 1e-5rad (units: " + ", ".join(ANGLE_UNITS) + ")"
     )
 
