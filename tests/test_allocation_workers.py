@@ -90,9 +90,9 @@ def test_a_failing_helper_is_reported_in_one_line(monkeypatch) -> None:
         solve(_cell(3, 20, 6), method="tangent", workers=2)
 
 
-@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2", 65, 10**12])
 def test_workers_must_be_a_whole_number_of_processes(workers) -> None:
-    with pytest.raises(SolverError, match=r"workers = .*; allowed: a whole number of processes >= 1"):
+    with pytest.raises(SolverError, match=r"workers = .*; allowed: a whole number of processes from 1 to 64"):
         solve(_cell(3, 5, 2), method="tangent", workers=workers)
 
 

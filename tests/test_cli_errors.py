@@ -528,3 +528,23 @@ def test_a_move_that_fails_half_way_puts_back_the_files_moved_before_it(tmp_path
     # a.png moved in before b.png failed: it is the old one again, and new/ is gone.
     assert snapshot(out) == before and not (out / "new").exists() and staging_leftovers(out) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["allocate", "vmc_3axis", "--station", "1", "--station", "spindle"],
+     "--station: found '1' and 'spindle', both station 'spindle'; allowed: each station once"),
+    (["pareto", "vmc_3axis", "--station", "spindle", "--station", "spindle"],
+     "--station: found 'spindle' twice, both station 'spindle'"),
+    (["allocate", "vmc_3axis", "--pose", "x=0,y=250,z=-200", "--pose", "x=0,y=250,z=-200"],
+     "--pose: found 'x=0,y=250,z=-200' twice; allowed: each pose once"),
+    (["allocate", "vmc_3axis", "--robust", "--station", "1"], "--robust with --station; allowed: one of them"),
+    (["pareto", "vmc_3axis", "--robust", "--station", "1"], "--robust with --station; allowed: one of them"),
+    (["allocate", "vmc_3axis", "--yield-target", "0.5", "--robust"], "--yield-target with --robust"),
+    (["allocate", "vmc_3axis", "--workers", "4", "--method", "lattice"],
+     "--workers 4 with --method lattice; allowed: --workers above 1 with --method auto or tangent"),
+    (["allocate", "vmc_3axis", "--workers", "1000"], "--workers: found 1000; allowed: a whole number of processes from 1 to 64"),
+])
+def test_options_that_would_be_ignored_or_repeated_are_refused(capsys: pytest.CaptureFixture, argv: list[str],
+                                                               expected: str) -> None:
+    # Each of these had run, ignoring an option or failing on an internal name.
+    assert expected in one_line(capsys, argv + (["--samples", "0"] if argv[0] == "allocate" else []))

@@ -179,6 +179,10 @@ def test_option_defaults_written_in_the_cli_equal_the_library_constants() -> Non
     assert common.DEFAULT_MARGIN == importance.DEFAULT_MARGIN
     assert common.ANGLE_LIMIT_FLOOR == orientation.ANGLE_LIMIT_FLOOR
     assert common.GRID_POSE_LIMIT == designs.MAX_POSES
+    from allocator.allocation import exact as allocation_exact
+    from allocator.cli import allocation_cmd
+
+    assert allocation_cmd.MAX_WORKERS == allocation_exact.MAX_WORKERS
 
 
 def test_every_lazily_exported_name_resolves_to_its_module() -> None:

@@ -415,6 +415,11 @@ class _Units:
         return math.ldexp(value, -self.exponent) + self.shift + (-self.slack if lower else self.slack)
 
 
+MAX_WORKERS = 64
+"""Most processes of one search (``workers``): each is a forked copy of the problem, and the
+boxes of one search do not keep more than a few dozen busy."""
+
+
 def _needs_normalising(problem: AllocationProblem, low: float) -> bool:
     if low < 1.0 or problem.cost_scale > 2.0 ** _COST_CEILING_EXPONENT:
         return True
@@ -599,8 +604,8 @@ def solve(
     started = time.perf_counter()
     if method not in METHODS:
         raise SolverError(f"method = {method!r}; allowed: {', '.join(repr(m) for m in METHODS)}")
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise SolverError(f"workers = {workers!r}; allowed: a whole number of processes >= 1")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= MAX_WORKERS:
+        raise SolverError(f"workers = {workers!r}; allowed: a whole number of processes from 1 to {MAX_WORKERS}")
     use_highspy = method in ("highspy", "solutions", "lattice", "tangent") or (
         method == "auto" and str(solver).upper() == "HIGHS" and search.available() and strengthen)
     if use_highspy and not (isinstance(time_limit, (int, float)) and time_limit > 0):

@@ -27,6 +27,8 @@ pareto_front = _lazy_function("allocator.allocation", "pareto_front")
 # `solve`'s methods (allocator.allocation.exact.METHODS, which imports cvxpy: the parser
 # stays light with its own copy; a test holds the two equal).
 SEARCH_METHODS = ("auto", "highspy", "solutions", "lattice", "tangent", "cvxpy")
+MAX_WORKERS = 64
+"""``allocator.allocation.exact.MAX_WORKERS``, copied for the same reason."""
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -96,7 +98,28 @@ def _check_inputs(machine, args: argparse.Namespace, poses) -> None:
 
 
 def _poses(args: argparse.Namespace) -> list[dict[str, float]] | None:
-    return [parse_pose(p) for p in args.pose] if args.pose else None
+    if not args.pose:
+        return None
+    poses = [parse_pose(p) for p in args.pose]
+    for i, pose in enumerate(poses):
+        if pose in poses[:i]:
+            raise AllocatorError(f"--pose: found {args.pose[i]!r} twice; allowed: each pose once")
+    return poses
+
+
+def _stations(machine, args: argparse.Namespace) -> list[str] | None:
+    """The stations of --station (names), each once; None without the option."""
+    if not args.station:
+        return None
+    if args.robust:
+        raise AllocatorError("--robust with --station; allowed: one of them (--robust constrains every station)")
+    names = [machine.station(s).name for s in args.station]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            first = args.station[names.index(name)]
+            twice = f"{first!r} and {args.station[i]!r}" if first != args.station[i] else f"{first!r} twice"
+            raise AllocatorError(f"--station: found {twice}, both station {name!r}; allowed: each station once")
+    return names
 
 
 def _cuts_text(cuts: dict) -> str:
@@ -111,10 +134,13 @@ def run_allocate(args: argparse.Namespace) -> int:
     grid = parse_grid(args.grid, machine)
     theta = angle_limit_from_args(args)
     poses = _poses(args)
-    stations = [machine.station(s).name for s in args.station] if args.station else None
+    stations = _stations(machine, args)
     _check_inputs(machine, args, poses)
-    if args.workers < 1:
-        raise AllocatorError(f"--workers: found {args.workers}; allowed: a whole number of processes >= 1")
+    if not 1 <= args.workers <= MAX_WORKERS:
+        raise AllocatorError(f"--workers: found {args.workers}; allowed: a whole number of processes from 1 to {MAX_WORKERS}")
+    if args.workers > 1 and args.method not in ("auto", "tangent"):
+        raise AllocatorError(f"--workers {args.workers} with --method {args.method}; allowed: --workers above 1 with "
+                             "--method auto or tangent (the helpers expand the tangent search's boxes)")
     if args.yield_target is not None:
         return _run_yield(args, machine, grid, theta)
     args.progress_line("exact least-cost search")
@@ -179,13 +205,14 @@ def _run_yield(args: argparse.Namespace, machine, grid, theta) -> int:
     """``allocate --yield-target P``: the machine-yield design beside the per-station optimum."""
     if not 0 < args.yield_target < 1:
         raise AllocatorError(f"--yield-target: found {args.yield_target}; allowed: a probability strictly between 0 and 1")
-    for flag, given in (("--pose", args.pose), ("--angle-limit", theta), ("--certify", args.certify or None)):
+    for flag, given in (("--pose", args.pose), ("--angle-limit", theta), ("--certify", args.certify or None),
+                        ("--robust", args.robust or None)):
         if given is not None:
             raise AllocatorError(f"--yield-target with {flag}; allowed: --yield-target with --station, --reference "
                                  "and the solver options")
     res = design.allocate(
         machine, yield_target=args.yield_target, radius=args.radius,
-        stations=[machine.station(s).name for s in args.station] if args.station else None,
+        stations=_stations(machine, args),
         reference=args.reference, solver=args.solver, method=args.method, time_limit=args.time_limit,
         mc_samples=args.samples, seed=args.seed, grid=grid, progress=args.progress_line.search("allocate --yield-target"),
         workers=args.workers,
@@ -281,7 +308,7 @@ def run_pareto(args: argparse.Namespace) -> int:
         return orientation.joint_critical_pose(machine, grades, radius=args.radius, angle_limit=theta,
                                                stations=stations_, grid=grid)
 
-    stations = [machine.station(s).name for s in args.station] if args.station else None
+    stations = _stations(machine, args)
     if args.robust:
         stations = [s.name for s in machine.stations]
     reference = args.reference or next(iter(machine.schemes))
