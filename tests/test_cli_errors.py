@@ -548,3 +548,14 @@ def test_options_that_would_be_ignored_or_repeated_are_refused(capsys: pytest.Ca
                                                                expected: str) -> None:
     # Each of these had run, ignoring an option or failing on an internal name.
     assert expected in one_line(capsys, argv + (["--samples", "0"] if argv[0] == "allocate" else []))
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["simulate", "vmc_3axis", "--pose", "x=0"], "--pose 'x=0': pose: missing variable(s) ['y', 'z']"),
+    (["analyze", "vmc_3axis", "--pose", "x=0,y=0,z=0,q=1"], "--pose 'x=0,y=0,z=0,q=1': pose: found unknown variable(s) ['q']"),
+    (["allocate", "vmc_3axis", "--pose", "x=0", "--samples", "0"], "--pose 'x=0': pose: missing variable(s)"),
+    (["simulate", "vmc_3axis", "--grade", "x axis=30"], "--grade: grades: 'x axis': found 30; allowed: 3..9"),
+    (["certify", "vmc_3axis", "--grade", "x_axis=3"], "--grade: grades: found unknown component 'x_axis'"),
+])
+def test_pose_and_grade_errors_name_their_option(capsys: pytest.CaptureFixture, argv: list[str], expected: str) -> None:
+    assert expected in one_line(capsys, argv)

@@ -120,6 +120,8 @@ CASES: list[tuple[str, Edit, str, list[str]]] = [
      ["'ground'", "disconnected"]),
     ("station_unknown_body", _set(["stations", 2, "tool"], "t9"), "stations[2].tool",
      ["'t9'", "'t3'", "one of"]),
+    ("variable_name_with_equals", _set(["variables", "a=b"], {"kind": "length", "range": [0.0, 1.0]}),
+     "variables.a=b", ["found 'a=b'", "a variable name of letters, digits and '_'"]),
     ("station_without_parameters", _add_idle_station, "stations[6]",
      ["station 'idle'", "no error parameters along its chain b1 -> probe", "at least one error parameter between part and tool"]),
     ("pattern_matches_nothing", _append_pattern("cutter support", 0, "a2-q?.pos.ez"),

@@ -91,8 +91,11 @@ def _check_inputs(machine, args: argparse.Namespace, poses) -> None:
     """Names in --pose and --reference exist: checked before any search starts."""
     from allocator.model.tolerances import resolve_grades
 
-    for pose in poses or []:
-        machine.pose_vector(pose)
+    for text, pose in zip(args.pose or [], poses or []):
+        try:
+            machine.pose_vector(pose)
+        except AllocatorError as exc:
+            raise AllocatorError(f"--pose {text!r}: {exc}") from None
     if args.reference:
         resolve_grades(machine, args.reference)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from allocator import _lazy_function, _lazy_module
 
 from .common import (
-    add_grid, add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, parse_grid, parse_pose,
+    add_grid, add_model, add_output, add_scheme, add_station_pose, emit, grades_from_args, load, machine_pose, parse_grid,
 )
 
 workspace = _lazy_module("allocator.analysis.workspace")
@@ -55,8 +55,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     grid = parse_grid(args.grid, machine)
     if args.pose:
-        pose = parse_pose(args.pose)
-        machine.pose_vector(pose)
+        pose = machine_pose(machine, args.pose)
         section = pose_analysis(machine, machine.station(args.station or 1).name, pose)
         emit(args, section.data, section.text, "analyze_pose")
         return 0
@@ -79,8 +78,7 @@ def run_sensitivity(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     grid = parse_grid(args.grid, machine)
     if args.pose:
-        pose = parse_pose(args.pose)
-        machine.pose_vector(pose)
+        pose = machine_pose(machine, args.pose)
         station = machine.station(args.station or 1).name
     else:
         stations = [machine.station(args.station).name] if args.station else None

@@ -62,6 +62,16 @@ def parse_pose(text: str) -> dict[str, float]:
     return pose
 
 
+def machine_pose(machine: Machine, text: str) -> dict[str, float]:
+    """``--pose`` text → a pose of ``machine``, every variable named once; errors name --pose."""
+    pose = parse_pose(text)
+    try:
+        machine.pose_vector(pose)
+    except AllocatorError as exc:
+        raise UsageError(f"--pose {text!r}: {exc}") from None
+    return pose
+
+
 def parse_grades(items: list[str] | None) -> dict[str, int]:
     """Repeated ``--grade "x guide rail=3"`` options → ``{"x guide rail": 3}``."""
     out: dict[str, int] = {}
@@ -149,7 +159,13 @@ def grades_from_args(machine: Machine, args: argparse.Namespace) -> str | dict[s
 
     scheme = getattr(args, "scheme", None) or next(iter(machine.schemes))
     overrides = parse_grades(getattr(args, "grade", None))
-    return resolve_grades(machine, scheme, overrides)
+    base = resolve_grades(machine, scheme)
+    if not overrides:
+        return base
+    try:
+        return resolve_grades(machine, scheme, overrides)
+    except AllocatorError as exc:  # the scheme itself resolved: an override is at fault
+        raise UsageError(f"--grade: {exc}") from None
 
 
 def emit(args: argparse.Namespace, data: Mapping[str, Any], text: str, name: str) -> None:

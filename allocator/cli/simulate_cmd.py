@@ -11,7 +11,7 @@ from allocator.model.tolerances import variances
 from .common import (
     DEFAULT_MARGIN, DEFAULT_RADIUS,
     add_angle_limit, add_grid, add_scheduler, add_model, add_output, add_scheme, add_station_pose, angle_limit_from_args, emit,
-    grades_from_args, load, parse_grid, parse_pose,
+    grades_from_args, load, machine_pose, parse_grid,
 )
 
 montecarlo = _lazy_module("allocator.synthesis.montecarlo")
@@ -60,8 +60,7 @@ def _sigma_rule(args: argparse.Namespace) -> str:
 def where(machine, grades, args: argparse.Namespace) -> tuple[str, dict[str, float]]:
     """Station and pose from --station/--pose, else the critical pose of these grades."""
     if args.pose:
-        pose = parse_pose(args.pose)
-        machine.pose_vector(pose)  # validates the names
+        pose = machine_pose(machine, args.pose)
         return machine.station(args.station or 1).name, pose
     stations = [machine.station(args.station).name] if args.station else None
     crit = synthesis.critical_pose(machine, grades, radius=args.radius, stations=stations,

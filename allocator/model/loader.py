@@ -187,6 +187,10 @@ def _variables(section: Reader) -> dict[str, Variable]:
         raise section.fail("", "an empty table", "at least one variable, e.g. [variables.z]")
     out: dict[str, Variable] = {}
     for key, _ in section.items():
+        if not NAME_RULE.fullmatch(key):
+            # --pose x=1,y=2 and --grid x=8 split on ',' and '=': a name holding either,
+            # or a space, could never be given a value.
+            raise section.fail(key, key, "a variable name of letters, digits and '_' (it is written in --pose V=VAL,...)")
         v = section.table(key)
         v.only(("kind", "range", "description"))
         kind = v.string("kind", choices=VARIABLE_KINDS)
