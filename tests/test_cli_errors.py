@@ -559,3 +559,13 @@ def test_options_that_would_be_ignored_or_repeated_are_refused(capsys: pytest.Ca
 ])
 def test_pose_and_grade_errors_name_their_option(capsys: pytest.CaptureFixture, argv: list[str], expected: str) -> None:
     assert expected in one_line(capsys, argv)
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["simulate", "vmc_3axis", "--method", "mc", "--margin", "0.05", "--samples", "1000"],
+     "--margin with --method mc; allowed: --margin with --method is"),
+    (["simulate", "vmc_3axis", "--pose", "x=0,y=250,z=-200", "--grid", "4"], "--grid with --pose; allowed: one of them"),
+])
+def test_simulate_refuses_options_its_method_would_not_read(capsys: pytest.CaptureFixture, argv: list[str],
+                                                            expected: str) -> None:
+    assert expected in one_line(capsys, argv)

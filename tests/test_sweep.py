@@ -70,6 +70,7 @@ def test_cost_assumptions_scale_the_named_components_only(vmc) -> None:
                 factor * design.component_cost(comp, g), rel=1e-15)
     assert sweep.scaled_machine(vmc, sweep.BASELINE) is vmc
     for bad, what in [("spindle=2", "unknown component"), ("z axis=-1", "factor within"), ("z axis=nan", "factor within"),
+                      ("z axis=2;z axis=3", "found 'z axis' twice in 'z axis=2;z axis=3'"),
                       ("z axis", "COMPONENT=FACTOR"), ("", "COMPONENT=FACTOR")]:
         with pytest.raises(AllocatorError, match=what):
             sweep.parse_cost_scale(bad, vmc)

@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=METHODS, default="exact",
                    help="exact | mc | paper (827 x 9) | qmc | is (importance sampling of rare failures "
                    "P(e_v > r)) | all (mc, paper, qmc)")
-    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN,
+    p.add_argument("--margin", type=float, default=None,
                    help="--method is: truncation margin below the first-order failure radius (default 0.02)")
     add_scheduler(p, "--method mc: sample chunks as tasks")
     p.add_argument("--distribution", choices=("model", "normal", "uniform"), default="model",
@@ -73,6 +73,13 @@ def run(args: argparse.Namespace) -> int:
     grades = grades_from_args(machine, args)
     if args.samples < 1:
         raise AllocatorError(f"--samples: found {args.samples}; allowed: a positive integer")
+    # Options the chosen method would not read are refused rather than dropped.
+    if args.margin is not None and args.method != "is":
+        raise AllocatorError(f"--margin with --method {args.method}; allowed: --margin with --method is "
+                             "(the importance sampling's truncation margin)")
+    if args.pose and getattr(args, "grid", None):
+        raise AllocatorError("--grid with --pose; allowed: one of them (--grid designs the critical-pose search "
+                             "that --pose replaces)")
     theta = angle_limit_from_args(args)
     if not args.pose:
         args.progress_line("critical pose")
@@ -135,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
 def _importance(machine, grades, station, pose, args, data) -> list[str]:
     """``--method is``: P(e_v > r) by importance sampling on the nonlinear chain."""
     est = importance.simulate(machine, grades, station=station, pose=pose, radius=args.radius, samples=args.samples,
-                              seed=args.seed, margin=args.margin, distribution=args.distribution)
+                              seed=args.seed, margin=DEFAULT_MARGIN if args.margin is None else args.margin,
+                              distribution=args.distribution)
     data["is"] = est.to_dict()
     return [
         f"  is    ({est.samples:,d} samples, seed {est.seed}): P(e_v > r) = {est.p_fail:.4e}  95% CI "

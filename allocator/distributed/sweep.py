@@ -66,6 +66,8 @@ def parse_cost_scale(text: str, machine: Machine) -> CostVariant:
             raise AllocatorError(f"--cost-scale: unknown component {name!r}; {allowed}")
         if not _FACTOR_MIN <= factor <= _FACTOR_MAX:  # NaN fails too
             raise AllocatorError(f"--cost-scale: {name} = {value!r}; {allowed}")
+        if name in factors:
+            raise AllocatorError(f"--cost-scale: found {name!r} twice in {text!r}; {allowed}, each component once")
         factors[name] = factor
     if not factors:
         raise AllocatorError(f"--cost-scale: found {text!r}; {allowed}")
