@@ -224,8 +224,8 @@ def test_component_cost_over_every_grade(shoe_last: Machine) -> None:
 
 def test_component_without_cost_model_is_an_error(shoe_last_dict: dict) -> None:
     del shoe_last_dict["components"]["worm gear"]["cost"]
-    machine = machine_from_dict(shoe_last_dict)
-    with pytest.raises(AllocatorError, match="worm gear.*no cost model"):
+    machine = machine_from_dict(shoe_last_dict, source="my_machine.toml")
+    with pytest.raises(AllocatorError, match=r"^my_machine.toml: components.worm gear.cost: found nothing \(no cost model\)"):
         design.scheme_cost(machine, scheme_grades("primary"))
 
 

@@ -34,15 +34,19 @@ from allocator.synthesis.certificate import Certificate, certify as certify_work
 Constraint = tuple[str, dict[str, float]]
 
 
-def component_cost(component: Component, grade: int) -> float:
+def component_cost(component: Component, grade: int, source: str | None = None) -> float:
     """Cost of one component at one grade, from its cost model.
 
     Reciprocal, Spotts and exponential models are evaluated at the tolerance (µm) of the
-    component's first rule; a cost table is looked up by grade.
+    component's first rule; a cost table is looked up by grade. ``source`` (the model
+    file) starts the error line of a component without a cost model.
     """
     if component.cost is None:
+        from allocator.model.loader import display_source
+
+        file = f"{display_source(source)}: " if source else ""
         raise AllocatorError(
-            f"components.{component.name}.cost: found nothing (no cost model); allowed: cost = {{ model = \"table\" | "
+            f"{file}components.{component.name}.cost: found nothing (no cost model); allowed: cost = {{ model = \"table\" | "
             "\"reciprocal\" | \"reciprocal_power\" | \"spotts\" | \"exponential\", ... } in the component's table of the model file"
         )
     from allocator.model import standards
@@ -54,7 +58,7 @@ def component_cost(component: Component, grade: int) -> float:
 
 def scheme_cost(machine: Machine, grades: Mapping[str, int]) -> float:
     """Total cost of a full grade assignment."""
-    return sum(component_cost(machine.components[c], int(g)) for c, g in grades.items())
+    return sum(component_cost(machine.components[c], int(g), machine.source) for c, g in grades.items())
 
 
 def _label(station: str, pose: Mapping[str, float]) -> str:
@@ -125,7 +129,7 @@ def build_problem(
                 if p in index:
                     table[gi, index[p]] = (band / 6.0) ** 2
         variances.append(table)
-        costs.append(np.array([component_cost(comp, g) for g in cand[c]]))
+        costs.append(np.array([component_cost(comp, g, machine.source) for g in cand[c]]))
     m = len(constraints)
     theta = None if angle_limit is None else check_angle_limit(angle_limit)
     jacs = np.zeros((m if theta is None else 2 * m, 3, len(parameters)))
@@ -464,7 +468,7 @@ def _correlated_result(machine: Machine, constraints: Sequence[Constraint], surr
                         angle_limit=angle_limit, correlation_bound=None)
     evaluator = correlated.TrueEvaluator(machine, raw.parameters, raw.jacobians, radius, raw.groups)
     cand = dict(zip(raw.components, raw.grades))
-    costing = lambda c, g: component_cost(machine.components[c], int(g))  # noqa: E731
+    costing = lambda c, g: component_cost(machine.components[c], int(g), machine.source)  # noqa: E731
     enumerated = correlated.cheapest_by_enumeration(evaluator, cand, costing, target)
     chosen = enumerated or correlated.improve(evaluator, surrogate.grades, cand, costing, target)
     cost = scheme_cost(machine, chosen)
