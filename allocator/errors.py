@@ -30,7 +30,15 @@ class ModelError(AllocatorError):
 
 
 class StandardsError(AllocatorError):
-    """A standards-table lookup outside the table (size or grade)."""
+    """A standards-table lookup outside the table (size or grade).
+
+    ``argument`` names the input at fault (``"size"``, ``"module"``, ``"grade"``), so that a
+    model-file message can point at its key.
+    """
+
+    def __init__(self, message: str, argument: str = "size") -> None:
+        super().__init__(message)
+        self.argument = argument
 
 
 class InfeasibleError(AllocatorError):

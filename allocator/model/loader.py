@@ -358,7 +358,8 @@ def _components(section: Reader, machine: Machine, stations: tuple[Station, ...]
             try:
                 standards.tolerance_um(table, size, grades_raw[0], module_mm=module)
             except StandardsError as exc:
-                raise g.fail("size", size, str(exc)) from None
+                key = "module" if exc.argument == "module" else "size"
+                raise g.fail(key, module if key == "module" else size, str(exc)) from None
             # Every allowed grade must have a tolerance at this size, not just the tightest.
             for grade in range(grades_raw[0] + 1, grades_raw[1] + 1):
                 try:

@@ -186,7 +186,7 @@ def _check_table(table: object) -> str:
 
 def _check_number(table: str, what: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-        raise StandardsError(f"{table}: {what} must be a finite number in mm, found {value!r}")
+        raise StandardsError(f"{table}: {what} must be a finite number in mm, found {value!r}", what)
     return float(value)
 
 
@@ -386,7 +386,7 @@ def tolerance_um(table: str, size_mm: float, grade: int, *, module_mm: float | N
         if module_mm is None:
             raise StandardsError(
                 f"{table}: module_mm is required "
-                f"({_fmt(_ISO1328_M_LIMITS[0])} <= m <= {_fmt(_ISO1328_M_LIMITS[-1])} mm)"
+                f"({_fmt(_ISO1328_M_LIMITS[0])} <= m <= {_fmt(_ISO1328_M_LIMITS[-1])} mm)", "module"
             )
         m = _check_number(table, "module", module_mm)
         d_lim, m_lim = _ISO1328_D_LIMITS, _ISO1328_M_LIMITS
@@ -399,7 +399,7 @@ def tolerance_um(table: str, size_mm: float, grade: int, *, module_mm: float | N
         if km is None:
             raise StandardsError(
                 f"{table}: module {_fmt(m)} mm is outside the table "
-                f"({_fmt(m_lim[0])} <= m <= {_fmt(m_lim[-1])} mm)"
+                f"({_fmt(m_lim[0])} <= m <= {_fmt(m_lim[-1])} mm)", "module"
             )
         # ISO 1328-1 evaluates its formulas at the geometric mean of each band.
         d_mean = math.sqrt(d_lim[kd] * d_lim[kd + 1])
@@ -409,7 +409,7 @@ def tolerance_um(table: str, size_mm: float, grade: int, *, module_mm: float | N
     if module_mm is not None:
         raise StandardsError(
             f"{table}: takes no module, found module_mm={module_mm!r}; "
-            "only iso1328_Fp and iso1328_fpt take one"
+            "only iso1328_Fp and iso1328_fpt take one", "module"
         )
     t = _load(table)
     k = _band_index(t.lower, t.upper, size, spec.lower_inclusive)
