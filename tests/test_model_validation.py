@@ -120,6 +120,7 @@ CASES: list[tuple[str, Edit, str, list[str]]] = [
      ["'ground'", "disconnected"]),
     ("station_unknown_body", _set(["stations", 2, "tool"], "t9"), "stations[2].tool",
      ["'t9'", "'t3'", "one of"]),
+    ("no_schemes", _set(["schemes"], {}), "schemes", ["found 'no schemes'", "at least one named scheme"]),
     ("gear_module_outside_table", _set(["components", "worm gear", "governs", 0, "module"], 100.0),
      "components.worm gear.governs[0].module", ["found 100.0", "module 100 mm is outside the table (0.5 <= m <= 70 mm)"]),
     ("variable_name_with_equals", _set(["variables", "a=b"], {"kind": "length", "range": [0.0, 1.0]}),

@@ -28,7 +28,9 @@ class Reader:
         self.file, self.data, self.key = file, data, key
 
     def where(self, name: str) -> str:
-        """Dotted key of ``name`` inside this table."""
+        """Dotted key of ``name`` inside this table (the table's own key for ``""``)."""
+        if not name:
+            return self.key
         return f"{self.key}.{name}" if self.key else name
 
     def fail(self, name: str, found: Any, allowed: str) -> ModelError:
