@@ -298,6 +298,8 @@ def cost_model_from_dict(d: Mapping[str, Any], *, where: str) -> CostModel:
     if not isinstance(d, Mapping):
         raise ModelError(where, "model", d, "a table with a 'model' key")
     kind = d.get("model")
+    if kind is None:
+        raise ModelError(where, "model", "nothing (missing key)", " | ".join(_PARAMS))
     # A TOML list or table here is unhashable: test the type before the name lookup.
     if not isinstance(kind, str) or kind not in _PARAMS:
         raise ModelError(where, "model", kind, " | ".join(_PARAMS))

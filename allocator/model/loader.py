@@ -160,6 +160,7 @@ def machine_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Mac
     if not NAME_RULE.fullmatch(base):
         raise head.fail("base", base, "a body name of letters, digits and '_' (it becomes part of parameter names)")
     description = head.string("description", "")
+    head.string("reference", "")  # a citation for readers; checked, not used
 
     variables = _variables(top.table("variables"))
     joints = _bodies(top.table("bodies"), base, variables)
