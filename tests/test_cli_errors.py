@@ -569,3 +569,27 @@ def test_pose_and_grade_errors_name_their_option(capsys: pytest.CaptureFixture, 
 def test_simulate_refuses_options_its_method_would_not_read(capsys: pytest.CaptureFixture, argv: list[str],
                                                             expected: str) -> None:
     assert expected in one_line(capsys, argv)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_stdout_that_cannot_be_written_is_named_in_one_line() -> None:
+    with open("/dev/full", "w") as full:
+        done = subprocess.run([sys.executable, "-m", "allocator", "check", "vmc_3axis"], stdout=full,
+                              stderr=subprocess.PIPE, text=True, env=subprocess_env(), timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == ["allocator: error: <stdout>: No space left on device"]
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["allocate", "vmc_3axis", "--angle-limit", "-5urad"], "(a value that starts with '-' is written --angle-limit=VALUE)"),
+    (["allocate", "vmc_3axis", "--station="], "allowed: constrain this station (see:"),
+])
+def test_argument_messages_read_whole(capsys: pytest.CaptureFixture, argv: list[str], expected: str) -> None:
+    assert expected in one_line(capsys, argv)
+
+
+def test_a_symlink_loop_is_not_called_a_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "a.toml").symlink_to(tmp_path / "b.toml")
+    (tmp_path / "b.toml").symlink_to(tmp_path / "a.toml")
+    assert "found 'a symbolic link that leads nowhere (a loop or a missing target)'" in one_line(
+        capsys, ["check", str(tmp_path / "a.toml")])

@@ -10,6 +10,7 @@ from __future__ import annotations
 from . import interrupts  # noqa: I001
 
 import argparse
+import contextlib
 import sys
 import warnings
 
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             from .common import run_command
 
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), _named_stdout():
                 warnings.simplefilter("default")
                 # Unclosed-file notes left by an interrupted import are for developers.
                 warnings.simplefilter("ignore", ResourceWarning)
@@ -90,6 +91,45 @@ def main(argv: list[str] | None = None) -> int:
             print("allocator: terminated", file=sys.stderr)
             return interrupts.leave(143)
     return 2  # pragma: no cover - every path above returns
+
+
+class _NamedStream:
+    """A text stream whose write errors name it (``<stdout>: No space left on device``)."""
+
+    def __init__(self, inner, name: str) -> None:
+        self._inner, self._name = inner, name
+
+    def _named(self, exc: OSError) -> OSError:
+        return OSError(exc.errno, exc.strerror or str(exc), self._name)
+
+    def write(self, text: str) -> int:
+        try:
+            return self._inner.write(text)
+        except OSError as exc:
+            raise self._named(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._inner.flush()
+        except OSError as exc:
+            raise self._named(exc) from None
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+
+@contextlib.contextmanager
+def _named_stdout():
+    """Results go to stdout; when it cannot take them (a full disk, a closed pipe) the one
+    error line says so instead of a bare 'No space left on device'. Flushed inside, so
+    that the error is raised here and not at interpreter exit."""
+    inner = sys.stdout
+    sys.stdout = _NamedStream(inner, "<stdout>")
+    try:
+        yield
+        sys.stdout.flush()
+    finally:
+        sys.stdout = inner
 
 
 def _one_line(text: str) -> str:

@@ -70,6 +70,8 @@ def option_name(action: argparse.Action | None) -> str:
 
 def _help_clause(action: argparse.Action) -> str:
     text = (action.help or "").split(";")[0]
+    if text.count("(") > text.count(")"):
+        text = text[:text.rfind("(")]  # the ';' fell inside a parenthesis: drop its start
     return re.sub(r"\s+", " ", text).strip() or "a value"
 
 
@@ -146,7 +148,8 @@ class Parser(argparse.ArgumentParser):
                 name = max(name.split("/"), key=len)
             if rest.startswith("expected one argument"):
                 action = self._action_for(name)
-                rest = "found no value; allowed: " + (self._allowed(action) if action else "a value")
+                rest = "found no value; allowed: " + (self._allowed(action) if action else "a value") + (
+                    f" (a value that starts with '-' is written {name}=VALUE)")
             elif rest.startswith("expected"):
                 rest = f"found too few values; allowed: {rest}"
             elif rest.startswith("ignored explicit argument"):

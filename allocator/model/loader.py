@@ -60,6 +60,9 @@ def resolve_model_path(name_or_path: str | Path) -> Path:
     if stem in models and path.parent in (Path("."), Path("models")):
         return models[stem]
     known = ", ".join(sorted(models))
+    if path.is_symlink():
+        raise ModelError(str(name_or_path), "(file)", "a symbolic link that leads nowhere (a loop or a missing target)",
+                         "a link to an existing file")
     raise ModelError(str(name_or_path), "(file)", "no such file",
                      f"an existing path or a built-in model: {known}" + did_you_mean(stem, models))
 
