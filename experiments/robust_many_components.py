@@ -143,10 +143,16 @@ def split_components(data: dict[str, Any], per_station: tuple[str, ...] = PER_ST
             for name in names:
                 scheme[name] = grade
     if "calibration" in out:
-        # The calibrated span is the same on every copy of the reducer housing.
-        out["calibration"]["constants"] = [
-            c.replace('"reducer housing"', '"reducer housing <station>"') for c in out["calibration"].get("constants", [])
-        ]
+        # A calibrated constant of a split component is the same on each of its copies.
+        constants = []
+        for c in out["calibration"].get("constants", []):
+            split = next((cname for cname in copies if c.startswith(f'components."{cname}".')), None)
+            if split is None:
+                constants.append(c)
+                continue
+            rest = c[len(f'components."{split}"'):]
+            constants.extend(f'components."{name}"{rest}' for name in copies[split])
+        out["calibration"]["constants"] = constants
     out["machine"]["name"] = out["machine"]["name"] + ", per-station components"
     return out
 

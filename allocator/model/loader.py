@@ -176,7 +176,7 @@ def machine_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> Mac
     components = _components(top.table("components"), probe, stations)
     schemes = _schemes(top.table("schemes"), components)
     budget = _budget(top.table("budget"), probe, schemes)
-    calibration = _calibration(top.table("calibration", default={}))
+    calibration = _calibration(top.table("calibration", default={}), top.data)
     probe.components = components
     correlations = parse_correlations(top, probe)
     return Machine(
@@ -427,8 +427,42 @@ def _budget(section: Reader, machine: Machine, schemes: Mapping[str, Any]) -> Bu
     return Budget(scheme, fraction, signs)
 
 
-def _calibration(section: Reader) -> Calibration:
+_KEY_STEP = re.compile(r'(?:"([^"]+)"|([A-Za-z0-9_-]+))((?:\[\d+\])*)')
+
+
+def _key_value(data: Any, path: str) -> Any:
+    """The value at a dotted key of the model file (``components."reducer housing".governs[1].span``),
+    or raise KeyError."""
+    at, pos = data, 0
+    while True:
+        m = _KEY_STEP.match(path, pos)
+        if not m or not isinstance(at, Mapping) or (m.group(1) or m.group(2)) not in at:
+            raise KeyError(path)
+        at = at[m.group(1) or m.group(2)]
+        for index in re.findall(r"\[(\d+)\]", m.group(3)):
+            if not isinstance(at, list) or int(index) >= len(at):
+                raise KeyError(path)
+            at = at[int(index)]
+        pos = m.end()
+        if pos == len(path):
+            return at
+        if path[pos] != ".":
+            raise KeyError(path)
+        pos += 1
+
+
+def _calibration(section: Reader, data: Mapping[str, Any]) -> Calibration:
     section.only(("constants", "target", "method"))
-    return Calibration(section.strings("constants", ()), section.string("target", ""), section.string("method", ""))
+    constants = section.strings("constants", ())
+    for i, key in enumerate(constants):
+        # A fitted constant names a number of this file; a wrong name would document nothing.
+        try:
+            value = _key_value(data, key)
+        except KeyError:
+            value = None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise section.fail(f"constants[{i}]", key, 'the dotted key of a number in this file, e.g. '
+                               'components."reducer housing".governs[1].span')
+    return Calibration(constants, section.string("target", ""), section.string("method", ""))
 
 
