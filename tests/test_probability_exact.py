@@ -168,12 +168,26 @@ def test_zero_weights_change_nothing_alone_or_beside_a_long_form(width):
 
 def test_a_large_rank_three_covariance_is_its_three_eigenvalues():
     # eigvalsh leaves ~397 round-off residues of ~1e-17 for the zero eigenvalues; they are
-    # zeros, not 397 more weights.
+    # zeros, not 397 more weights, for the probability and for its gradient's value alike.
+    from allocator.prob import ball_probability_gradient
+
     q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(400, 400)))
     cov = q[:, :3] @ np.diag([1.0, 0.5, 0.2]) @ q[:, :3].T
     cov = 0.5 * (cov + cov.T)
     for r in (0.3, 1.0, 3.0):
-        assert abs(ball_probability(cov, r) - quadratic_form_cdf([1.0, 0.5, 0.2], r * r)) < 1e-12
+        want = quadratic_form_cdf([1.0, 0.5, 0.2], r * r)
+        assert abs(ball_probability(cov, r) - want) < 1e-12
+        assert abs(ball_probability_gradient(cov[None], r)[0][0] - want) < 1e-12
+
+
+@pytest.mark.parametrize("k", [3, 11, 301])
+def test_empty_batches_give_empty_answers(k):
+    from allocator.prob import ball_probability_gradient
+
+    assert quadratic_form_cdf(np.zeros((0, k)), np.zeros(0)).shape == (0,)
+    assert ball_probability(np.zeros((0, k, k)), 1.0).shape == (0,)
+    value, grad = ball_probability_gradient(np.zeros((0, k, k)), 1.0)
+    assert value.shape == (0,) and grad.shape == (0, k, k)
 
 
 def test_more_than_300_positive_weights_are_refused_with_the_count():

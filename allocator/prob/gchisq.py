@@ -101,7 +101,7 @@ def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object])
     """``evaluate(rows, N)`` over the rows of u grouped by their node count, so that a row
     gives the same bits alone or in any batch; results are arrays (or tuples of arrays)
     whose first axis is the row."""
-    if u.shape[1] <= 10:
+    if u.shape[1] <= 10 or u.shape[0] == 0:
         return evaluate(u, 28)
     n = _node_count(u)
     levels = np.unique(n)
@@ -123,7 +123,7 @@ def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object])
 
 def _check_count(w: np.ndarray, func: str, what: str) -> None:
     """Refuse forms with more positive weights than the error bound is measured for."""
-    if w.shape[-1] <= _K_MAX:
+    if w.shape[-1] <= _K_MAX or w.size == 0:
         return
     counts = np.count_nonzero(np.atleast_2d(w) > 0.0, axis=-1)
     i = int(np.argmax(counts))
@@ -353,7 +353,7 @@ def ball_probability_gradient(cov: object, radius: float) -> tuple[np.ndarray, n
 
 def _gradient_of(s: np.ndarray, r: float, func: str) -> tuple[np.ndarray, np.ndarray]:
     lam, vec = np.linalg.eigh(s)
-    lam = np.maximum(lam, 0.0)
+    lam = _round_off_zeroed(lam)  # as ball_probability: residues of zero are not weights
     x = r * r
     if np.any(_beyond_range(lam.max(axis=1, initial=0.0), x)):
         raise AllocatorError(f"{func}: an eigenvalue exceeds {_U_MAX:g} x radius^2 / 2; allowed: smaller covariances")
