@@ -8,6 +8,7 @@ failed or interrupted run; progress is checked line by line on a fake search.
 
 from __future__ import annotations
 
+import errno
 import io
 import math
 import os
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
@@ -593,3 +595,51 @@ def test_a_symlink_loop_is_not_called_a_missing_file(tmp_path: Path, capsys: pyt
     (tmp_path / "b.toml").symlink_to(tmp_path / "a.toml")
     assert "found 'a symbolic link that leads nowhere (a loop or a missing target)'" in one_line(
         capsys, ["check", str(tmp_path / "a.toml")])
+
+
+def _failing_move(monkeypatch: pytest.MonkeyPatch, fails: Callable[[str, str], bool]) -> None:
+    from allocator.report import io as report_io
+
+    real = os.replace
+
+    def replace(src, dst, *args, **kwargs):
+        if fails(str(src), str(dst)):
+            raise OSError(errno.ENOSPC, "No space left on device", str(src))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(report_io.os, "replace", replace)
+
+
+def test_a_move_that_fails_half_way_puts_back_files_and_links_alike(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (tmp_path / "target.csv").write_text("linked\n")
+    (out / "a.csv").symlink_to(tmp_path / "target.csv")
+    (out / "b.csv").write_text("old b\n")
+    (out / "untouched").symlink_to(tmp_path / "nowhere")
+    _failing_move(monkeypatch, lambda src, dst: dst.endswith("c.csv") and ".staging-" in src)
+    with pytest.raises(OutputFolderError, match=r"No space left on device: '.*out/c.csv'"):
+        with StagedFolder(out) as stage:
+            for name in ("a.csv", "b.csv", "c.csv"):
+                (stage / name).write_text("new\n")
+    assert (out / "a.csv").is_symlink() and (out / "a.csv").read_text() == "linked\n"
+    assert (out / "b.csv").read_text() == "old b\n" and not (out / "c.csv").exists()
+    assert (out / "untouched").is_symlink()  # a link the run never wrote is not its to remove
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "target.csv"]
+
+
+def test_old_files_that_cannot_be_put_back_are_kept_and_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.csv").write_text("old a\n")
+    # The move of c.csv fails, and so does putting a.csv's old copy back.
+    _failing_move(monkeypatch, lambda src, dst: (dst.endswith("c.csv") and ".staging-" in src) or ".previous-" in src)
+    with pytest.raises(OutputFolderError) as caught:
+        with StagedFolder(out) as stage:
+            for name in ("a.csv", "c.csv"):
+                (stage / name).write_text("new\n")
+    message = str(caught.value)
+    assert "1 file(s) it had already replaced could not be put back" in message
+    kept = Path(re.search(r"their old contents are in '([^']+)'", message).group(1))
+    assert [p.read_text() for p in kept.iterdir()] == ["old a\n"]

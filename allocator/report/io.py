@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -108,6 +109,41 @@ def signals_deferred() -> Iterator[None]:
             signal.raise_signal(pending[0])
 
 
+def _check_targets(out: Path, targets: list[Path]) -> None:
+    """Refuse, before anything moves, what would stop a move: a folder where a new file must
+    go, or something other than a folder where a folder of new files must be."""
+    for dst in targets:
+        if dst.is_dir() and not dst.is_symlink():
+            raise IsADirectoryError(errno.EISDIR, "a folder is where a new file must go", str(dst))
+        for d in dst.parents:
+            if d == out or not d.is_relative_to(out):
+                break
+            if os.path.lexists(d) and not d.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "a file is where a folder of new files must be", str(d))
+
+
+def _keep_copy(path: Path, copy: Path) -> Path | None:
+    """A copy of ``path`` (a hard link to it, a symbolic link itself, or a copy of a regular
+    file) at ``copy``; None when none can be made, and the move goes ahead as a plain
+    rename, as it would without the copy."""
+    try:
+        os.link(path, copy, follow_symlinks=False)
+        return copy
+    except OSError:
+        pass
+    try:
+        if path.is_symlink():
+            os.symlink(os.readlink(path), copy)
+            return copy
+        if path.is_file():
+            shutil.copy2(path, copy)
+            return copy
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(copy)
+    return None
+
+
 class OutputFolderError(AllocatorError):
     """The output folder cannot be written: one line naming it."""
 
@@ -196,38 +232,48 @@ class StagedFolder:
             os.rename(self.path, self.out)
             return
         files.sort(key=lambda p: p.name == self.last)
-        # Each file moves in by one atomic rename; the file it replaces is kept (a hard link,
-        # or a copy) until every move has succeeded, so that a move that fails half-way (a
-        # folder where a file should go, a full disk) puts back the files moved before it.
+        targets = [(src, self.out / src.relative_to(self.path)) for src in files]
+        _check_targets(self.out, [dst for _, dst in targets])
+        # Each file moves in by one atomic rename; what it replaces is kept (a hard link, or
+        # a copy) until every move has succeeded, so that a move that fails half-way (a full
+        # disk, a file system that refuses) puts back the files moved before it.
         keep = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.previous-", dir=self.path.parent))
-        done: list[tuple[Path, Path | None]] = []
+        moved: list[tuple[Path, Path | None, bool]] = []  # (destination, its old copy, it existed)
         made: list[Path] = []
+        kept = False
         try:
-            for i, src in enumerate(files):
-                dst = self.out / src.relative_to(self.path)
+            for i, (src, dst) in enumerate(targets):
                 for d in reversed([dst.parent, *dst.parent.parents]):
-                    if not d.exists() and d.is_relative_to(self.out):
+                    if not os.path.lexists(d) and d.is_relative_to(self.out):
                         d.mkdir()
                         made.append(d)
-                old = None
-                if dst.is_file() and not dst.is_symlink():
-                    old = keep / str(i)
-                    try:
-                        os.link(dst, old)
-                    except OSError:
-                        shutil.copy2(dst, old)
-                done.append((dst, old))
+                existed = os.path.lexists(dst)
+                old = _keep_copy(dst, keep / str(i)) if existed else None
                 os.replace(src, dst)
-        except OSError:
-            for dst, old in reversed(done):
-                with contextlib.suppress(OSError):
+                moved.append((dst, old, existed))
+        except OSError as exc:
+            lost = []
+            for dst, old, existed in reversed(moved):
+                try:
                     if old is not None:
                         os.replace(old, dst)
-                    elif dst.is_file() or dst.is_symlink():
-                        dst.unlink()
+                    elif existed:
+                        lost.append(dst)  # replaced, and no copy could be kept
+                    else:
+                        os.unlink(dst)
+                except OSError:
+                    lost.append(dst)
             for d in reversed(made):
                 with contextlib.suppress(OSError):
                     d.rmdir()
+            if lost:
+                kept = any(keep.iterdir())
+                raise self._fail(
+                    f"cannot be written ({exc.strerror or exc}{self._where(exc)}); {len(lost)} file(s) it had already "
+                    f"replaced could not be put back ({', '.join(repr(str(p)) for p in lost)})"
+                    + (f": their old contents are in {str(keep)!r}" if kept else "")
+                ) from None
             raise
         finally:
-            shutil.rmtree(keep, ignore_errors=True)
+            if not kept:
+                shutil.rmtree(keep, ignore_errors=True)
