@@ -543,7 +543,8 @@ def test_a_move_that_fails_half_way_puts_back_the_files_moved_before_it(tmp_path
     (["pareto", "vmc_3axis", "--robust", "--station", "1"], "--robust with --station; allowed: one of them"),
     (["allocate", "vmc_3axis", "--yield-target", "0.5", "--robust"], "--yield-target with --robust"),
     (["allocate", "vmc_3axis", "--workers", "4", "--method", "lattice"],
-     "--workers 4 with --method lattice; allowed: --workers above 1 with --method auto or tangent"),
+     "--workers 4 with --method lattice; allowed: --workers above 1 with --method tangent"),
+    (["allocate", "vmc_3axis", "--workers", "2"], "--workers 2 with --method auto; allowed: --workers above 1 with --method tangent"),
     (["allocate", "vmc_3axis", "--workers", "1000"], "--workers: found 1000; allowed: a whole number of processes from 1 to 64"),
 ])
 def test_options_that_would_be_ignored_or_repeated_are_refused(capsys: pytest.CaptureFixture, argv: list[str],

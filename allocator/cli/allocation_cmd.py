@@ -141,9 +141,11 @@ def run_allocate(args: argparse.Namespace) -> int:
     _check_inputs(machine, args, poses)
     if not 1 <= args.workers <= MAX_WORKERS:
         raise AllocatorError(f"--workers: found {args.workers}; allowed: a whole number of processes from 1 to {MAX_WORKERS}")
-    if args.workers > 1 and args.method not in ("auto", "tangent"):
+    # Only the tangent search has helpers; the default (the persistent master, whose cuts
+    # carry over between pose rounds) would take the processes and not use them.
+    if args.workers > 1 and args.method != "tangent":
         raise AllocatorError(f"--workers {args.workers} with --method {args.method}; allowed: --workers above 1 with "
-                             "--method auto or tangent (the helpers expand the tangent search's boxes)")
+                             "--method tangent (the helpers expand the tangent search's boxes)")
     if args.yield_target is not None:
         return _run_yield(args, machine, grid, theta)
     args.progress_line("exact least-cost search")
