@@ -542,6 +542,8 @@ def test_a_move_that_fails_half_way_puts_back_the_files_moved_before_it(tmp_path
     (["allocate", "vmc_3axis", "--robust", "--station", "1"], "--robust with --station; allowed: one of them"),
     (["pareto", "vmc_3axis", "--robust", "--station", "1"], "--robust with --station; allowed: one of them"),
     (["allocate", "vmc_3axis", "--yield-target", "0.5", "--robust"], "--yield-target with --robust"),
+    (["allocate", "vmc_3axis", "--yield-target", "0.5", "--target", "0.667"],
+     "--target 0.667 with --yield-target 0.5; allowed: one of them"),
     (["allocate", "vmc_3axis", "--workers", "4", "--method", "lattice"],
      "--workers 4 with --method lattice; allowed: --workers above 1 with --method tangent"),
     (["allocate", "vmc_3axis", "--workers", "2"], "--workers 2 with --method auto; allowed: --workers above 1 with --method tangent"),

@@ -12,7 +12,7 @@ from allocator import _lazy_function, _lazy_module
 from ..errors import AllocatorError
 from .parser import parse_float, parse_int
 from .common import (
-    DEFAULT_RADIUS,
+    DEFAULT_RADIUS, DEFAULT_TARGET,
     add_angle_limit, add_grid, add_model, add_scheduler, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
 )
 
@@ -56,7 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "  allocator allocate shoe_last --target 0.667 --robust --json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--target", type=float, default=0.667, help="required P(e_v <= r) (default 0.667)")
+    # No default in the parser: --target given beside --yield-target must be told apart from
+    # the default, which run_allocate fills in (DEFAULT_TARGET).
+    p.add_argument("--target", type=float, default=None, help=f"required P(e_v <= r) (default {DEFAULT_TARGET})")
     p.add_argument("--samples", type=int, default=1_000_000, help="Monte Carlo samples for the check (0: skip)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--certify", action="store_true",
@@ -147,7 +149,12 @@ def run_allocate(args: argparse.Namespace) -> int:
         raise AllocatorError(f"--workers {args.workers} with --method {args.method}; allowed: --workers above 1 with "
                              "--method tangent (the helpers expand the tangent search's boxes)")
     if args.yield_target is not None:
+        if args.target is not None:
+            raise AllocatorError(f"--target {args.target:.10g} with --yield-target {args.yield_target:.10g}; allowed: one "
+                                 "of them (--target per station, --yield-target for the product over stations)")
         return _run_yield(args, machine, grid, theta)
+    if args.target is None:
+        args.target = DEFAULT_TARGET
     args.progress_line("exact least-cost search")
     res = design.allocate(
         machine, target=args.target, radius=args.radius, stations=stations, poses=poses,
