@@ -227,6 +227,11 @@ def test_component_without_cost_model_is_an_error(shoe_last_dict: dict) -> None:
     machine = machine_from_dict(shoe_last_dict, source="my_machine.toml")
     with pytest.raises(AllocatorError, match=r"^my_machine.toml: components.worm gear.cost: found nothing \(no cost model\)"):
         design.scheme_cost(machine, scheme_grades("primary"))
+    # The report's table of grade costs names the file too.
+    from allocator.report.sections import grade_cost_table
+
+    with pytest.raises(AllocatorError, match=r"^my_machine.toml: components.worm gear.cost: found nothing"):
+        grade_cost_table(machine)
 
 
 def test_a_fixed_cost_per_component_does_not_prove_a_correlated_design(monkeypatch: pytest.MonkeyPatch) -> None:

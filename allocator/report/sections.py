@@ -70,7 +70,7 @@ def grade_cost_table(machine: Machine) -> list[str]:
     lines = ["| component | " + " | ".join(f"grade {g}" for g in grades) + " |",
              "|---|" + "---|" * len(grades)]
     for comp in machine.components.values():
-        cells = [f"{component_cost(comp, g):.1f}" if g in comp.grade_values else "—" for g in grades]
+        cells = [f"{component_cost(comp, g, machine.source):.1f}" if g in comp.grade_values else "—" for g in grades]
         lines.append(f"| {comp.name} | " + " | ".join(cells) + " |")
     return lines
 
