@@ -259,6 +259,8 @@ BAD_ARGV = [
     (["allocate", "shoe_last", "--target", "0.9999999999"], ["--target", "probability"]),
     (["allocate", "shoe_last", "--target", "1"], ["--target"]),
     (["allocate", "shoe_last", "--time-limit", "0"], ["--time-limit", "> 0"]),
+    (["simulate", "shoe_last", "--method", "is", "--margin", "nan"], ["--margin", "'nan'", ">= 0 and <= 0.999999999"]),
+    (["simulate", "shoe_last", "--method", "is", "--margin", "1"], ["--margin", "found 1;", "fraction of the failure radius"]),
     (["pareto", "shoe_last", "--targets", "0.5:0.9999999999:3"], ["--targets"]),
     (["pareto", "shoe_last", "--targets", "0.5:0.9:1e9"], ["--targets"]),
     (["pareto", "shoe_last", "--budgets", "-5"], ["--budgets", "-5", ">= 0"]),

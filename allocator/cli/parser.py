@@ -31,6 +31,7 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
     "--target": (0.0, 1.0 - 1e-9, True, "a probability"),
     "--radius": (0.0, 1e6, True, "a limit on e_v in mm"),
     "--time-limit": (0.0, 1e7, True, "a time in seconds"),
+    "--margin": (0.0, 1.0 - 1e-9, False, "a fraction of the failure radius"),
 }
 """Bounds of the options commands share. A target at or above 1 − 1e-9 is refused: the
 probabilities are computed to about 1e-10, so a tighter target cannot be told from 1."""
