@@ -40,15 +40,16 @@ def _evaluate(problem: AllocationProblem, idx: np.ndarray, floors: np.ndarray, b
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The costs above the floors that order a chunk ``(b,)``, their tie tolerances ``(b,)``
     and the probabilities ``(b, m)``."""
-    var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
     size = np.zeros(idx.shape[0])
     for j in range(problem.n_components):
-        var += problem.variances[j][idx[:, j]]
         size += np.abs(problem.costs[j][idx[:, j]])
     if blocks:
         rows = max(1, _GATHER_ENTRIES // (9 * problem.n_components * problem.n_constraints))
         p = np.concatenate([problem.probabilities(idx[i:i + rows]) for i in range(0, idx.shape[0], rows)])
     else:
+        var = np.broadcast_to(problem.fixed_variance, (idx.shape[0], problem.n_parameters)).copy()
+        for j in range(problem.n_components):
+            var += problem.variances[j][idx[:, j]]
         jac = problem.jacobians
         cov = np.einsum("irk,bk,isk->birs", jac, var, jac)
         p = np.asarray(ball_probability(cov.reshape(-1, 3, 3), problem.radius)).reshape(idx.shape[0], -1)
