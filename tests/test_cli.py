@@ -299,6 +299,11 @@ def test_allocate_method_option_runs_that_search_and_finds_the_same_least_cost(c
         data = json.loads(out)
         assert data["allocation"]["solver"].startswith(solver), (method, data["allocation"]["solver"])
         assert data["optimal"] is True and data["cost"] == pytest.approx(default["cost"], rel=1e-12)
+    # The text report counts in words: one pose, one pose round (not "1 poses").
+    rc, out, err = run(capsys, *argv[:-1])
+    assert rc == 0, err
+    counted = next(line for line in out.splitlines() if line.strip().startswith("optimal:"))
+    assert re.search(r", 1 pose, .* over 1 pose round, ", counted), counted
     rc, out, err = run(capsys, *argv, "--method", "fastest")
     assert rc == 2 and out == ""
     assert "--method" in err and "'fastest'" in err and "tangent" in err

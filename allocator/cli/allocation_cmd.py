@@ -89,6 +89,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_pareto)
 
 
+def _count(n: int, noun: str) -> str:
+    """``1 pose``, ``2 poses``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def _check_inputs(machine, args: argparse.Namespace, poses) -> None:
     """Names in --pose and --reference exist: checked before any search starts."""
     from allocator.model.tolerances import resolve_grades
@@ -131,7 +136,7 @@ def _cuts_text(cuts: dict) -> str:
     """``10 cuts (1 hull, 9 no-good)`` for a result's cut counts."""
     total = sum(int(v) for v in cuts.values())
     parts = ", ".join(f"{int(v)} {k.replace('_', '-')}" for k, v in cuts.items() if v)
-    return f"{total} cuts" + (f" ({parts})" if parts else "")
+    return _count(total, "cut") + (f" ({parts})" if parts else "")
 
 
 def run_allocate(args: argparse.Namespace) -> int:
@@ -176,8 +181,9 @@ def run_allocate(args: argparse.Namespace) -> int:
         "  " + ", ".join(f"{c}={g}" for c, g in res.grades.items()),
         f"  cost {res.cost:.1f}   exact P {res.probability:.4f} at station {res.critical.station} "
         + ", ".join(f"{k}={v:.4g}" for k, v in res.critical.pose.items()),
-        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.solver}, {a.iterations} solves, {a.nodes} nodes, {_cuts_text(a.cuts)}, {len(res.constraints)} poses, "
-        f"{res.exact_time_s:.2f} s exact search over {res.pose_rounds} pose round(s), {res.solve_time_s:.2f} s in all)",
+        f"  optimal: {res.optimal} ({a.status}; lower bound {a.lower_bound:.6g}, gap {a.gap:.2%}; {a.solver}, {_count(a.iterations, 'solve')}, {_count(a.nodes, 'node')}, {_cuts_text(a.cuts)}, "
+        f"{_count(len(res.constraints), 'pose')}, {res.exact_time_s:.2f} s exact search over "
+        f"{_count(res.pose_rounds, 'pose round')}, {res.solve_time_s:.2f} s in all)",
     ]
     if theta is not None:
         lines.append(f"  P_tilt {res.p_tilt:.4f}, joint bound P * P_tilt {res.joint_bound:.4f} at that pose")
