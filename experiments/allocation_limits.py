@@ -16,10 +16,21 @@ Five measurements on the scaling benchmark's instances (``bench_allocation_scale
   or more apart skip the grades between (their cost is not convex in the log-variance).
 * ``rounds``: the tangent branch and bound on 20 × 6 seeds with 2 separation rounds per box
   (the search's) and with 25 (each box's rows near convergence): boxes against seconds.
+* ``incumbent``: the tangent branch and bound on the hardest 20 × 6 seeds started from its
+  own first incumbent and from the proven optimum: if the boxes barely fall, the bound, not
+  the incumbent, is what a proof waits for.
+* ``disjunction``: on the hardest 20 × 6 seed, the converged root LP against the best bound
+  one component's disjunction gives (every grade of that component fixed in turn, each box
+  LP converged, the least of them): how much of the gap a single branching level can close.
+* ``convexity``: random covariance pairs on the boundary ``P = p`` and points between them;
+  the worst ``P − p`` there per target. Where it is negative the set ``{Σ : P ≥ p}`` is not
+  convex, so rows linear in the variances cannot be tangent planes of it: the hull rows
+  must hold for the rank-one extremes as well.
 
 Usage::
 
     python experiments/allocation_limits.py [--long-limit 60] [--out experiments/results/allocation_limits.json]
+    python experiments/allocation_limits.py --only incumbent,disjunction,convexity   # update those in the record
 """
 
 from __future__ import annotations
@@ -143,6 +154,90 @@ def measure_rounds(seeds: tuple[int, ...] = (0, 2), rounds: tuple[int, ...] = (2
     return {"instances": "20 components x 6 constraints", "search_rounds": kept, "rows": rows}
 
 
+def measure_incumbent(seeds: tuple[int, ...] = (6, 7, 12)) -> dict[str, Any]:
+    rows = []
+    own = branching._repair
+    for seed in seeds:
+        problem = scaling_instance(seed, 20, 6)
+        first = solve(problem, method="tangent", time_limit=300.0)
+        optimum = problem.indices_of(first.grades)
+        calls = []
+
+        def start_at_optimum(prob, point):
+            # The search's first repair gives its first incumbent (and the hull rows' basis).
+            calls.append(1)
+            return optimum.copy() if len(calls) == 1 else own(prob, point)
+
+        branching._repair = start_at_optimum
+        try:
+            again = solve(problem, method="tangent", time_limit=300.0)
+        finally:
+            branching._repair = own
+        rows.append({"seed": seed, "optimal": first.optimal and again.optimal, "same_cost": again.cost == first.cost,
+                     "boxes": first.nodes, "seconds": first.solve_time_s,
+                     "boxes_from_optimum": again.nodes, "seconds_from_optimum": again.solve_time_s})
+    return {"instances": "20 components x 6 constraints", "rows": rows}
+
+
+def measure_disjunction(seed: int = 7, rounds: int = _CONVERGED) -> dict[str, Any]:
+    problem = scaling_instance(seed, 20, 6)
+    best = solve(problem, method="tangent", time_limit=300.0)
+    lp = branching._CutLP(problem, _repair(problem, problem.cheapest()))
+    lo0, hi0 = problem.tightest(), np.array(problem.n_grades) - 1
+    root = lp.bound(lo0, hi0, rounds=_CONVERGED)[0]
+    per_component = {}
+    for j in range(problem.n_components):
+        least = np.inf
+        for g in range(problem.n_grades[j]):
+            lo, hi = lo0.copy(), hi0.copy()
+            lo[j] = hi[j] = g
+            if not problem.meets_target(lo[None, :])[0]:
+                continue  # the box's tightest point fails: no point of it passes
+            out = lp.bound(lo, hi, rounds=rounds)
+            if out is not None:
+                least = min(least, out[0])
+        # The root's bound holds in every box too (a box's rows may stop short of it).
+        per_component[problem.components[j]] = float(max(least, root))
+    name = max(per_component, key=per_component.get)
+    return {"instance": f"20 components x 6 constraints, seed {seed}", "seed": seed, "optimum": best.cost,
+            "optimal": best.optimal, "root_bound": root, "best_component": name,
+            "disjunctive_bound": per_component[name], "per_component": per_component,
+            "closed": (per_component[name] - root) / (best.cost - root)}
+
+
+def measure_convexity(targets: tuple[float, ...] = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99), pairs: int = 200,
+                      seed: int = 0) -> dict[str, Any]:
+    from scipy.optimize import brentq
+
+    from allocator.prob import ball_probability
+
+    rng = np.random.default_rng(seed)
+
+    def draw(kind: str) -> np.ndarray:
+        if kind == "rank one":
+            u = rng.normal(size=3)
+            return np.outer(u, u) + 1e-9 * np.eye(3)
+        a = rng.normal(size=(3, 3))
+        if kind == "anisotropic":
+            a = a @ np.diag(rng.uniform(0.01, 1.0, 3) ** 2)
+        return a @ a.T
+
+    def on_boundary(cov: np.ndarray, p: float) -> np.ndarray:
+        k = brentq(lambda a: float(ball_probability(np.exp(a) * cov, 1.0)) - p, -60.0, 60.0, xtol=1e-13)
+        return np.exp(k) * cov
+
+    rows = []
+    for p in targets:
+        worst = np.inf
+        for kind in ("rank one", "anisotropic", "full"):
+            for _ in range(pairs):
+                a, b = on_boundary(draw(kind), p), on_boundary(draw(kind), p)
+                mids = np.array([w * a + (1 - w) * b for w in (0.25, 0.5, 0.75)])
+                worst = min(worst, float(np.min(ball_probability(mids, 1.0))) - p)
+        rows.append({"target": p, "worst_excess": worst})
+    return {"pairs_per_kind": pairs, "kinds": ["rank one", "anisotropic", "full"], "seed": seed, "rows": rows}
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's paragraph on what limits the exact allocation, every number from ``record``."""
     r, c, long = record["root"], record["curvature"], record["long_run"]
@@ -200,7 +295,45 @@ def readme_block(record: dict[str, Any]) -> str:
             f"but takes {pair('seconds', many, '.0f')} s against {pair('seconds', few, '.0f')} s: each box "
             "costs its separation rounds more than the boxes they save."
         )
+    if all(key in record for key in ("incumbent", "disjunction", "convexity")):
+        inc, dj, cv = record["incumbent"], record["disjunction"], record["convexity"]
+
+        def count(n: int) -> str:
+            return f"{n:,d}".replace(",", "\u00a0")  # no line break inside the number
+
+        hard = max(inc["rows"], key=lambda row: row["boxes"])
+        others = ", ".join(f"{row['seed']}: {count(row['boxes_from_optimum'])} against {count(row['boxes'])}"
+                           for row in inc["rows"] if row is not hard)
+        failing = [row for row in cv["rows"] if row["worst_excess"] < 0]
+        holding = [row["target"] for row in cv["rows"] if row["worst_excess"] >= 0]
+        text += (
+            f" Nor is it the incumbent: started from the proven optimum, the hardest 20 × 6 seed ({hard['seed']}) "
+            f"still takes {count(hard['boxes_from_optimum'])} boxes against {count(hard['boxes'])} from its own "
+            f"start (seeds {others}). One component's disjunction does little: fixing each grade of "
+            f"{dj['best_component']} in turn (each box converged) lifts seed {dj['seed']}'s root from "
+            f"{dj['root_bound']:.2f} to {dj['disjunctive_bound']:.2f}, {dj['closed']:.0%} of the way to the "
+            f"optimum {dj['optimum']:.2f}, and no other component does more: the gap is spread over many "
+            "components, and the tree must be deep. Rows linear in the variances would price a mixture of "
+            "grades by its mean variance, but as tangent planes they need the set of covariances with P ≥ p "
+            "to be convex"
+        )
+        if failing:
+            worst = max(failing, key=lambda row: row["target"])
+            text += (
+                f", and it is not: between random boundary pairs ({count(len(cv['kinds']) * cv['pairs_per_kind'])} "
+                f"per target) P falls {-worst['worst_excess']:.3f} below p = {worst['target']:g}"
+                + (f" (none below from p = {min(t for t in holding if t > worst['target']):g} up)"
+                   if any(t > worst["target"] for t in holding) else "")
+                + "; valid rows linear in the variances, the hull rows, must therefore hold at the rank-one "
+                "extremes as well, which keeps them weak."
+            )
+        else:
+            text += "."
     return "\n".join(textwrap.wrap(text, width=90)) + "\n"
+
+
+_MEASUREMENTS = {"incumbent": measure_incumbent, "disjunction": measure_disjunction, "convexity": measure_convexity}
+"""The measurements ``--only`` can run again (the others need the whole run)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,9 +343,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--long-limit", type=float, default=60.0)
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--readme", action="store_true", help="print the README text of the record and stop")
+    parser.add_argument("--only", help="comma list of measurements to run again, the rest kept from --out")
     args = parser.parse_args(argv)
     if args.readme:
         sys.stdout.write(readme_block(json.loads(args.out.read_text())))
+        return 0
+    if args.only:
+        # Update the named measurements in the record as it stands; the others stay.
+        record = json.loads(args.out.read_text())
+        for name in args.only.split(","):
+            if name not in _MEASUREMENTS:
+                parser.error(f"--only: found {name!r}; allowed: {', '.join(_MEASUREMENTS)}")
+        for name in args.only.split(","):
+            record[name] = _MEASUREMENTS[name]()
+            print(name, record[name], flush=True)
+        write_json(args.out, record)
         return 0
     record: dict[str, Any] = {"load_before": [round(x, 2) for x in os.getloadavg()]}
     record["root"] = measure_root()
@@ -225,6 +370,9 @@ def main(argv: list[str] | None = None) -> int:
     print("mixing", {k: v for k, v in record["mixing"].items() if k != "mixes"}, flush=True)
     record["rounds"] = measure_rounds()
     print("rounds", record["rounds"], flush=True)
+    for name in ("incumbent", "disjunction", "convexity"):
+        record[name] = _MEASUREMENTS[name]()
+        print(name, record[name], flush=True)
     record["load_after"] = [round(x, 2) for x in os.getloadavg()]
     write_json(args.out, record)
     return 0
