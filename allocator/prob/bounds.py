@@ -19,7 +19,6 @@ import sys
 from allocator import _lazy_module
 
 special = _lazy_module("scipy.special")
-stats = _lazy_module("scipy.stats")
 
 from allocator.errors import AllocatorError
 from allocator.prob._checks import positive_scalar, probability
@@ -57,7 +56,11 @@ def sufficient_variance_bound(p: float, radius: float, dim: int = 3) -> float:
     if isinstance(dim, bool) or not isinstance(dim, numbers.Integral) or dim < 1:
         raise AllocatorError(f"{func}: dim = {dim!r}; allowed: an integer >= 1")
     # 1 - p is exact for p >= 1/2, so the upper-tail inverse keeps p close to 1 accurate.
-    q = stats.chi2.ppf(p, int(dim)) if p < 0.5 else stats.chi2.isf(1.0 - p, int(dim))
+    # F⁻¹_{χ²_d}(p) = 2 P⁻¹(d/2, p), through scipy.special: scipy.stats (the same functions
+    # underneath) takes about a second to import, and a target off the shipped hull table
+    # would pay it in its first solve.
+    half = 0.5 * int(dim)
+    q = 2.0 * special.gammaincinv(half, p) if p < 0.5 else 2.0 * special.gammainccinv(half, 1.0 - p)
     return r * r / float(q)
 
 
