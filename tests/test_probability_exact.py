@@ -166,6 +166,22 @@ def test_zero_weights_change_nothing_alone_or_beside_a_long_form(width):
         assert batch[1] == quadratic_form_cdf(full, float(full.sum()))
 
 
+@pytest.mark.parametrize("tiny", [1e-12, 1e-300])
+def test_weights_far_below_the_largest_count_as_little_as_zeros(tiny):
+    # Three unit weights beside 297 of ``tiny``: Q = χ²_3 + tiny · χ²_297, and
+    # P(χ²_297 > 600) < 1e-20, so P(Q ≤ x) lies in [F_3(x − 600 tiny) − 1e-20, F_3(x)].
+    # Counted as 300 weights, the contour had been stretched for them: 2e-7 off at 1e-12.
+    assert stats.chi2.sf(600.0, 297) < 1e-20
+    w = np.r_[np.ones(3), np.full(297, tiny)]
+    for x in (0.5, 3.0, 12.0):
+        p = quadratic_form_cdf(w, x)
+        assert stats.chi2.cdf(x - 600.0 * tiny, 3) - 1e-12 <= p <= stats.chi2.cdf(x, 3) + 1e-12
+    # A batch with a row of 300 equal weights (which needs the long contour) gives the same bits.
+    batch = quadratic_form_cdf(np.stack([w, np.ones(300)]), [12.0, 300.0])
+    assert batch[0] == quadratic_form_cdf(w, 12.0)
+    assert abs(batch[1] - stats.chi2.cdf(300.0, 300)) < 1e-11
+
+
 def test_a_large_rank_three_covariance_is_its_three_eigenvalues():
     # eigvalsh leaves ~397 round-off residues of ~1e-17 for the zero eigenvalues; they are
     # zeros, not 397 more weights, for the probability and for its gradient's value alike.

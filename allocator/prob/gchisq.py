@@ -82,17 +82,21 @@ _SYM_RTOL = 1e-9
 
 
 def _node_count(u: np.ndarray) -> np.ndarray:
-    """Contour points N per row of u (m, k), from the row's positive weights k⁺.
+    """Contour points N per row of u (m, k), from the row's effective number of weights.
 
-    N = 28 keeps the quadrature error near 1e-15 for k⁺ ≤ 10. More equal weights
+    N = 28 keeps the quadrature error near 1e-15 for k ≤ 10 weights. More equal weights
     concentrate Q around its mean, putting a branch point of order k/2 at z ≈ −k/2,
-    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k⁺ keeps it well
-    inside, measured against the χ²_k CDF up to k = 300. Zeros are factors of 1 and do not
-    count: counting them would stretch the contour, whose right end ``e^(0.17 N)`` must
-    then cancel (three unit weights beside 997 zeros had come out 0.19 off; beside 47 zeros
-    in a batch with a row of 50 weights, 3e-11).
+    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k keeps it well
+    inside, measured against the χ²_k CDF up to k = 300. The k that matters is how many
+    weights Q's spread rests on, k_eff = (Σu)² / Σu² (k for k equal weights): zeros, and
+    weights far below the largest, are factors of about 1 and must not count, for counting
+    them stretches the contour, whose right end ``e^(0.17 N)`` must then cancel (three
+    unit weights beside 997 zeros had come out 0.19 off; beside 297 weights of 1e-12,
+    2e-7 off; beside 47 zeros in a batch with a row of 50 weights, 3e-11).
     """
-    counts = np.count_nonzero(u, axis=1)
+    total = u.sum(axis=1)
+    square = np.einsum("ij,ij->i", u, u)
+    counts = np.divide(total * total, square, out=np.zeros_like(total), where=square > 0)
     n = np.ceil(20.0 + 6.0 * np.sqrt(counts)).astype(np.int64)
     return np.where(counts <= 10, 28, n + n % 2)
 
