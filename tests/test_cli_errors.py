@@ -636,15 +636,57 @@ def test_a_move_that_fails_half_way_puts_back_files_and_links_alike(tmp_path: Pa
 
 def test_old_files_that_cannot_be_put_back_are_kept_and_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "a.csv").write_text("old a\n")
-    # The move of c.csv fails, and so does putting a.csv's old copy back.
+    (out / "b").mkdir(parents=True)
+    for name in ("a.csv", "b/x.csv", "c.csv"):
+        (out / name).write_text(f"old {name}\n")
+    # The move of c.csv fails, and so does putting the old copies back.
     _failing_move(monkeypatch, lambda src, dst: (dst.endswith("c.csv") and ".staging-" in src) or ".previous-" in src)
     with pytest.raises(OutputFolderError) as caught:
         with StagedFolder(out) as stage:
-            for name in ("a.csv", "c.csv"):
+            (stage / "b").mkdir()
+            for name in ("a.csv", "b/x.csv", "c.csv"):
                 (stage / name).write_text("new\n")
     message = str(caught.value)
-    assert "1 file(s) it had already replaced could not be put back" in message
+    assert "2 file(s) it had already replaced could not be put back" in message and "under the same names" in message
     kept = Path(re.search(r"their old contents are in '([^']+)'", message).group(1))
-    assert [p.read_text() for p in kept.iterdir()] == ["old a\n"]
+    # Each old file under its own name (files move in path order, c.csv after b/x.csv), and
+    # nothing for c.csv, which was never replaced.
+    assert {str(p.relative_to(kept)): p.read_text() for p in kept.rglob("*") if p.is_file()} == {
+        "a.csv": "old a.csv\n", "b/x.csv": "old b/x.csv\n"}
+    assert (out / "c.csv").read_text() == "old c.csv\n"
+
+
+def _no_copies(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A file system without hard links and with no room for a copy."""
+    from allocator.report import io as report_io
+
+    def refuse(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(report_io.os, "link", refuse)
+    monkeypatch.setattr(report_io.shutil, "copy2", refuse)
+
+
+def test_a_file_that_cannot_be_copied_is_moved_aside_and_put_back(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    # Without a copy the move used to go ahead as a plain rename, and a later failure lost
+    # the old file; now the old file itself waits beside the folder until the moves are done.
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.csv").write_text("old a\n")
+    _no_copies(monkeypatch)
+    _failing_move(monkeypatch, lambda src, dst: dst.endswith("b.csv") and ".staging-" in src)
+    with pytest.raises(OutputFolderError, match=r"No space left on device: '.*out/b.csv'\)$"):
+        with StagedFolder(out) as stage:
+            (stage / "a.csv").write_text("new a\n")
+            (stage / "b.csv").write_text("new b\n")
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv"] and (out / "a.csv").read_text() == "old a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    # And when putting it back fails too, it is where the message says.
+    _failing_move(monkeypatch, lambda src, dst: ".previous-" in src)
+    with pytest.raises(OutputFolderError) as caught:
+        with StagedFolder(out) as stage:
+            (stage / "a.csv").write_text("new a\n")
+            (stage / "b.csv").write_text("new b\n")
+    kept = Path(re.search(r"their old contents are in '([^']+)'", str(caught.value)).group(1))
+    assert (kept / "a.csv").read_text() == "old a\n"

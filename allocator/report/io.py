@@ -124,8 +124,8 @@ def _check_targets(out: Path, targets: list[Path]) -> None:
 
 def _keep_copy(path: Path, copy: Path) -> Path | None:
     """A copy of ``path`` (a hard link to it, a symbolic link itself, or a copy of a regular
-    file) at ``copy``; None when none can be made, and the move goes ahead as a plain
-    rename, as it would without the copy."""
+    file) at ``copy``; None when none can be made (the caller then moves the file itself
+    aside)."""
     try:
         os.link(path, copy, follow_symlinks=False)
         return copy
@@ -142,6 +142,14 @@ def _keep_copy(path: Path, copy: Path) -> Path | None:
         with contextlib.suppress(OSError):
             os.unlink(copy)
     return None
+
+
+def _prune_empty(folder: Path) -> None:
+    """Remove the empty folders below ``folder`` (deepest first)."""
+    for d in sorted((p for p in folder.rglob("*") if p.is_dir() and not p.is_symlink()),
+                    key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):
+            d.rmdir()
 
 
 class OutputFolderError(AllocatorError):
@@ -163,9 +171,10 @@ class StagedFolder:
     normally a new ``out`` is the staging folder renamed, in one step; an existing ``out``
     receives every new file by an atomic rename, ``last`` (the report) last, with
     interrupts held back until the moves are done; files of ``out`` the run did not write
-    are left alone, and when a move fails the files moved before it are put back. When the
-    block raises (an error, Ctrl-C, SIGTERM) the staging folder is removed and ``out`` is
-    exactly as it was.
+    are left alone, and when a move fails the files moved before it are put back (should
+    that fail too, their old contents stay in a ``.previous-`` folder beside ``out``, under
+    their own names, and the error says where). When the block raises (an error, Ctrl-C,
+    SIGTERM) the staging folder is removed and ``out`` is exactly as it was.
 
     Raises
     ------
@@ -234,46 +243,65 @@ class StagedFolder:
         files.sort(key=lambda p: p.name == self.last)
         targets = [(src, self.out / src.relative_to(self.path)) for src in files]
         _check_targets(self.out, [dst for _, dst in targets])
-        # Each file moves in by one atomic rename; what it replaces is kept (a hard link, or
-        # a copy) until every move has succeeded, so that a move that fails half-way (a full
-        # disk, a file system that refuses) puts back the files moved before it.
+        # Each file moves in by one atomic rename. What it replaces is kept, under its own
+        # name in `keep`, until every move has succeeded, so that a move that fails half-way
+        # (a full disk, a file system that refuses) puts back the files moved before it.
+        # The copies (hard links, or copies) are all made before anything moves; a file of
+        # which neither can be made is moved aside in its turn instead, which needs no space.
         keep = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.previous-", dir=self.path.parent))
-        moved: list[tuple[Path, Path | None, bool]] = []  # (destination, its old copy, it existed)
+        spots = {dst: keep / dst.relative_to(self.out) for _, dst in targets if os.path.lexists(dst)}
+        copied: set[Path] = set()
+        moved: list[tuple[Path, Path | None]] = []  # (destination, where its old file is kept)
         made: list[Path] = []
-        kept = False
+        lost: list[Path] = []
         try:
-            for i, (src, dst) in enumerate(targets):
+            for dst, spot in spots.items():
+                spot.parent.mkdir(parents=True, exist_ok=True)
+                if _keep_copy(dst, spot) is not None:
+                    copied.add(dst)
+            for src, dst in targets:
                 for d in reversed([dst.parent, *dst.parent.parents]):
                     if not os.path.lexists(d) and d.is_relative_to(self.out):
                         d.mkdir()
                         made.append(d)
-                existed = os.path.lexists(dst)
-                old = _keep_copy(dst, keep / str(i)) if existed else None
-                os.replace(src, dst)
-                moved.append((dst, old, existed))
+                spot = spots.get(dst)
+                if spot is not None and dst not in copied:
+                    os.rename(dst, spot)  # no copy: the old file itself waits in `keep`
+                    moved.append((dst, spot))  # to go back even if the move below fails
+                    os.replace(src, dst)
+                else:
+                    os.replace(src, dst)
+                    moved.append((dst, spot))
         except OSError as exc:
-            lost = []
-            for dst, old, existed in reversed(moved):
+            stuck = []
+            for dst, spot in reversed(moved):
                 try:
-                    if old is not None:
-                        os.replace(old, dst)
-                    elif existed:
-                        lost.append(dst)  # replaced, and no copy could be kept
-                    else:
+                    if spot is not None:
+                        os.replace(spot, dst)
+                    elif os.path.lexists(dst):
                         os.unlink(dst)
                 except OSError:
-                    lost.append(dst)
+                    (lost if spot is not None else stuck).append(dst)
             for d in reversed(made):
                 with contextlib.suppress(OSError):
                     d.rmdir()
-            if lost:
-                kept = any(keep.iterdir())
-                raise self._fail(
-                    f"cannot be written ({exc.strerror or exc}{self._where(exc)}); {len(lost)} file(s) it had already "
-                    f"replaced could not be put back ({', '.join(repr(str(p)) for p in lost)})"
-                    + (f": their old contents are in {str(keep)!r}" if kept else "")
-                ) from None
+            if lost or stuck:
+                # `keep` is left holding the old files that are not back, and only those.
+                for dst, spot in spots.items():
+                    if dst not in lost:
+                        with contextlib.suppress(OSError):
+                            spot.unlink()
+                _prune_empty(keep)
+                text = f"cannot be written ({exc.strerror or exc}{self._where(exc)})"
+                if lost:
+                    text += (f"; {len(lost)} file(s) it had already replaced could not be put back "
+                             f"({', '.join(repr(str(p)) for p in lost)}): their old contents are in "
+                             f"{str(keep)!r}, under the same names")
+                if stuck:
+                    text += (f"; {len(stuck)} new file(s) could not be removed again "
+                             f"({', '.join(repr(str(p)) for p in stuck)})")
+                raise self._fail(text) from None
             raise
         finally:
-            if not kept:
+            if not lost:
                 shutil.rmtree(keep, ignore_errors=True)
