@@ -253,6 +253,8 @@ BAD_ARGV = [
     (["simulate", "shoe_last", "--distribution", "gaussian"], ["--distribution", "normal, uniform"]),
     (["simulate", "shoe_last", "--radius", "nan"], ["--radius", "nan"]),
     (["simulate", "shoe_last", "--radius", "inf"], ["--radius", "inf"]),
+    (["simulate", "shoe_last", "--radius", "1e-200"], ["--radius", "1e-200", ">= 1e-150"]),
+    (["sweep", "shoe_last", "--radii", "0.05,1e-200"], ["--radii", "1e-200", ">= 1e-150"]),
     (["reproduce", "shoe_last"], ["reproduce", "'shoe_last'", "--model shoe_last", "usage: allocator reproduce"]),
     (["reproduce", "--json"], ["reproduce", "--json", "usage: allocator reproduce"]),
     (["allocate", "shoe_last", "--grade", "x guide rail=3"], ["allocate", "--grade", "usage: allocator allocate"]),

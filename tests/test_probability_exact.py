@@ -166,6 +166,19 @@ def test_zero_weights_change_nothing_alone_or_beside_a_long_form(width):
         assert batch[1] == quadratic_form_cdf(full, float(full.sum()))
 
 
+@pytest.mark.parametrize("radius", [1e-200, 1e-160, [1.0, 1e-170]])
+def test_a_radius_whose_square_is_not_a_normal_float_is_refused(radius):
+    # 1e-200 had ended in a ZeroDivisionError in the gradient, 1e-160 in NaN.
+    from allocator.prob import ball_probability_gradient
+
+    cov = np.zeros((2, 3, 3))
+    with pytest.raises(AllocatorError, match=r"radius = 1e-[0-9]+.*allowed: radius >= 1e-150"):
+        ball_probability(cov, radius)
+    with pytest.raises(AllocatorError, match=r"allowed: radius >= 1e-150"):
+        ball_probability_gradient(cov, radius if np.ndim(radius) == 0 else radius[1])
+    assert ball_probability(cov, 1e-150).tolist() == [1.0, 1.0]
+
+
 @pytest.mark.parametrize("tiny", [1e-12, 1e-300])
 def test_weights_far_below_the_largest_count_as_little_as_zeros(tiny):
     # Three unit weights beside 297 of ``tiny``: Q = χ²_3 + tiny · χ²_297, and

@@ -120,7 +120,7 @@ def test_a_machine_written_here_through_the_cli(tmp_path: Path, capsys) -> None:
     (["--cost-scale", "nothing=2"], "--cost-scale: unknown component"),
     (["--radii", "0.05,abc"], "--radii"),
     (["--radii", "-0.05"], "--radii"),
-    (["--radii", "1e300"], "--radii: found 1e+300; allowed: a comma-separated list of lengths in mm, each > 0 and <= 1000000"),
+    (["--radii", "1e300"], "--radii: found 1e+300; allowed: a comma-separated list of lengths in mm, each >= 1e-150 and <= 1000000"),
     (["--radii", "nan"], "--radii: found nan"),
     (["--radii", ","], "--radii: found ','"),
     (["--cost-scale", "x axis=1e308"], "--cost-scale: x axis = '1e308'; allowed: COMPONENT=FACTOR pairs separated by ';' "

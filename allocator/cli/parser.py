@@ -29,7 +29,8 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
     "--samples": (0, 10**9, False, "a number of samples"),
     "--seed": (0, 2**63 - 1, False, "a random seed"),
     "--target": (0.0, 1.0 - 1e-9, True, "a probability"),
-    "--radius": (0.0, 1e6, True, "a limit on e_v in mm"),
+    # Below 1e-150 mm r² is no longer a normal float (allocator.prob.gchisq.RADIUS_MIN).
+    "--radius": (1e-150, 1e6, False, "a limit on e_v in mm"),
     "--time-limit": (0.0, 1e7, True, "a time in seconds"),
     "--margin": (0.0, 1.0 - 1e-9, False, "a fraction of the failure radius"),
 }

@@ -35,14 +35,15 @@ def _radii(text: str) -> list[float]:
     from ..errors import AllocatorError
     from .parser import BOUNDS
 
-    low, high = BOUNDS["--radius"][:2]
-    allowed = f"allowed: a comma-separated list of lengths in mm, each > {low:.10g} and <= {high:.10g} (as --radius)"
+    low, high, open_low = BOUNDS["--radius"][:3]
+    allowed = (f"allowed: a comma-separated list of lengths in mm, each {'>' if open_low else '>='} {low:.10g} and "
+               f"<= {high:.10g} (as --radius)")
     try:
         values = [float(r) for r in text.split(",") if r.strip()]
     except ValueError:
         raise AllocatorError(f"--radii: found {text!r}; {allowed}") from None
     for r in values:
-        if not low < r <= high:  # NaN fails too
+        if not ((low < r) if open_low else (low <= r)) or not r <= high:  # NaN fails too
             raise AllocatorError(f"--radii: found {r:g}; {allowed}")
     if not values:
         raise AllocatorError(f"--radii: found {text!r}; {allowed}")

@@ -73,6 +73,10 @@ _BLOCK_ENTRIES = 1 << 15
 # returned as 0 so that 2 w / x cannot overflow.
 _U_MAX = 1e250
 
+RADIUS_MIN = 1e-150
+"""Smallest radius accepted: below it r² is subnormal or 0, and 2 / r² overflows (a radius
+of 1e-200 had ended in a ZeroDivisionError in the gradient, 1e-160 in NaN)."""
+
 # Positive weights (eigenvalues) a form may have: the error bound is measured to here.
 _K_MAX = 300
 
@@ -385,17 +389,18 @@ def unchecked_ball_probability_gradient(cov: np.ndarray, radius: float) -> tuple
 
 def _radii(radius: object, m: int | None, func: str) -> np.ndarray:
     """Radii as an array broadcastable against m items (m None: a single covariance)."""
-    if isinstance(radius, float) and 0.0 < radius < math.inf:
+    if isinstance(radius, float) and RADIUS_MIN <= radius < math.inf:
         # The common call, checked without array round trips.
         return np.asarray(radius)
     r = finite_array("radius", radius, func)
     if r.ndim > 1 or (r.ndim == 1 and m is not None and r.shape[0] != m):
         raise AllocatorError(f"{func}: radius has shape {r.shape}; allowed: a scalar or ({m},)")
-    small = r <= 0.0
+    small = r < RADIUS_MIN
     if small.any():
         idx = first_bad(small) if r.ndim else None
         value = r[idx] if r.ndim else r
-        raise AllocatorError(f"{func}: radius = {show(value)}{where(idx)}; allowed: radius > 0")
+        raise AllocatorError(f"{func}: radius = {show(value)}{where(idx)}; allowed: radius >= {RADIUS_MIN:g} "
+                             "(its square must be a normal floating-point number)")
     return r
 
 
