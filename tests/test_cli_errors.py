@@ -483,6 +483,35 @@ def test_importing_the_library_leaves_the_signal_handlers_alone() -> None:
     assert proc.returncode == 0, proc.stderr
 
 
+def test_ctrl_c_turned_into_another_error_by_an_extension_is_still_one_line(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    # casadi's SWIG overload dispatch catches a KeyboardInterrupt raised inside a call and
+    # reports "NotImplementedError: Wrong number or type of arguments"; a Ctrl-C at that
+    # moment (about 0.2 s into `allocator check shoe_last`) had ended in that traceback.
+    from allocator.cli import common
+
+    def swallowing(args):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5.0)
+        except KeyboardInterrupt:
+            raise NotImplementedError("Wrong number or type of arguments for function 'mtimes'.") from None
+        return 0
+
+    # Python's own Ctrl-C handler, whatever this process inherited (a background job ignores SIGINT).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        monkeypatch.setattr(common, "run_command", swallowing)
+        assert main(["check", "vmc_3axis"]) == 130
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert capsys.readouterr().err.strip().splitlines() == ["allocator: interrupted"]
+    # Without a signal the same error is not hidden.
+    monkeypatch.setattr(common, "run_command", lambda args: (_ for _ in ()).throw(NotImplementedError("no")))
+    with pytest.raises(NotImplementedError):
+        main(["check", "vmc_3axis"])
+
+
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_signal_whose_exception_was_dropped_ends_the_run_at_the_next_step() -> None:
     # An exception raised by a signal handler while a finaliser runs is dropped by the

@@ -11,6 +11,7 @@ from . import interrupts  # noqa: I001
 
 import argparse
 import contextlib
+import signal
 import sys
 import warnings
 
@@ -77,20 +78,30 @@ def main(argv: list[str] | None = None) -> int:
                 # Unclosed-file notes left by an interrupted import are for developers.
                 warnings.simplefilter("ignore", ResourceWarning)
                 return int(run_command(args) or 0)
-        except AllocatorError as exc:
-            print(f"allocator: error: {_one_line(str(exc))}", file=sys.stderr)
-            return 2
-        except OSError as exc:
-            where = f"{exc.filename}: " if exc.filename else ""
-            print(f"allocator: error: {where}{exc.strerror or exc}", file=sys.stderr)
-            return 2
+        except Exception as exc:
+            signum = interrupts.pending()
+            if signum is not None:  # the signal's exception, turned into this one on its way up
+                return _signalled(signum)
+            if isinstance(exc, AllocatorError):
+                print(f"allocator: error: {_one_line(str(exc))}", file=sys.stderr)
+                return 2
+            if isinstance(exc, OSError):
+                where = f"{exc.filename}: " if exc.filename else ""
+                print(f"allocator: error: {where}{exc.strerror or exc}", file=sys.stderr)
+                return 2
+            raise
         except KeyboardInterrupt:
-            print("allocator: interrupted", file=sys.stderr)
-            return interrupts.leave(130)
+            return _signalled(signal.SIGINT)
         except interrupts.Terminated:
-            print("allocator: terminated", file=sys.stderr)
-            return interrupts.leave(143)
+            return _signalled(signal.SIGTERM)
     return 2  # pragma: no cover - every path above returns
+
+
+def _signalled(signum: int) -> int:
+    """The one line and exit code of a command ended by Ctrl-C (130) or SIGTERM (143)."""
+    interrupted = signum == signal.SIGINT
+    print(f"allocator: {'interrupted' if interrupted else 'terminated'}", file=sys.stderr)
+    return interrupts.leave(130 if interrupted else 143)
 
 
 class _NamedStream:

@@ -44,6 +44,18 @@ def check() -> None:
         raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
 
 
+def pending() -> int | None:
+    """The last signal that arrived inside :func:`handled` and was not raised again by
+    :func:`check`, or None.
+
+    An exception other than KeyboardInterrupt or :class:`Terminated` reaching the command's
+    top while a signal is pending is that signal's exception turned into another by a C
+    extension: casadi's SWIG wrappers, whose overload dispatch catches what a call raises
+    and reports ``NotImplementedError: Wrong number or type of arguments``.
+    """
+    return _received[-1] if _received else None
+
+
 @contextlib.contextmanager
 def handled() -> Iterator[None]:
     """Within the block SIGTERM raises :class:`Terminated` and SIGINT raises KeyboardInterrupt.
