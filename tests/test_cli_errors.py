@@ -687,6 +687,42 @@ def test_old_files_that_cannot_be_put_back_are_kept_and_named(tmp_path: Path, mo
     assert (out / "c.csv").read_text() == "old c.csv\n"
 
 
+@pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="needs /dev/shm")
+def test_an_output_folder_behind_a_link_to_another_file_system_is_updated(tmp_path: Path) -> None:
+    import shutil
+    import tempfile
+
+    target = Path(tempfile.mkdtemp(dir="/dev/shm"))
+    try:
+        if os.stat(target).st_dev == os.stat(tmp_path).st_dev:
+            pytest.skip("/dev/shm is on the same file system here")
+        (target / "old.txt").write_text("kept\n")
+        (tmp_path / "out").symlink_to(target)
+        # The staging folder had gone beside the link: 'Invalid cross-device link'.
+        assert main(["check", "vmc_3axis", "--out", str(tmp_path / "out")]) == 0
+        assert sorted(p.name for p in target.iterdir()) == ["check.json", "old.txt"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+        assert sorted(p.name for p in target.parent.iterdir() if p.name.startswith(f".{target.name}.")) == []
+    finally:
+        shutil.rmtree(target, ignore_errors=True)
+
+
+def test_a_mount_point_is_staged_inside_itself(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Where out is a mount point its parent is another file system; the staging folder then
+    # goes inside out, and nothing of it is left there after the moves.
+    from allocator.report import io as report_io
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("kept\n")
+    monkeypatch.setattr(report_io, "_same_device", lambda a, b: False)
+    with StagedFolder(out) as stage:
+        assert stage.parent == out
+        (stage / "new.txt").write_text("new\n")
+    assert sorted(p.name for p in out.iterdir()) == ["new.txt", "old.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
 def _no_copies(monkeypatch: pytest.MonkeyPatch) -> None:
     """A file system without hard links and with no room for a copy."""
     from allocator.report import io as report_io

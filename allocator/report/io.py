@@ -144,6 +144,14 @@ def _keep_copy(path: Path, copy: Path) -> Path | None:
     return None
 
 
+def _same_device(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` lie on one file system (False when either cannot be read)."""
+    try:
+        return os.stat(a).st_dev == os.stat(b).st_dev
+    except OSError:
+        return False
+
+
 def _prune_empty(folder: Path) -> None:
     """Remove the empty folders below ``folder`` (deepest first)."""
     for d in sorted((p for p in folder.rglob("*") if p.is_dir() and not p.is_symlink()),
@@ -200,6 +208,12 @@ class StagedFolder:
             raise self._fail(f"found {str(home)!r} in its path, which is not a folder; allowed: a folder to create or to update")
         # Beside out (or in its nearest existing ancestor): renames stay on one file system.
         where = self.out.parent if self.out.parent.is_dir() else home
+        if self.out.is_dir():
+            # The new files go into the folder out leads to (through a link, or a mount
+            # point): staged on that folder's file system, beside it or, for a mount point,
+            # inside it (a link to another file system had failed with 'Invalid cross-device link').
+            real = Path(os.path.realpath(self.out))
+            where = real.parent if _same_device(real.parent, real) else real
         try:
             self.path = Path(tempfile.mkdtemp(prefix=f".{self.out.name or 'out'}.staging-", dir=where))
         except OSError as exc:
