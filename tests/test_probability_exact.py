@@ -203,10 +203,14 @@ def test_a_large_rank_three_covariance_is_its_three_eigenvalues():
     q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(400, 400)))
     cov = q[:, :3] @ np.diag([1.0, 0.5, 0.2]) @ q[:, :3].T
     cov = 0.5 * (cov + cov.T)
+    from allocator.prob.gchisq import unchecked_ball_probability
+
     for r in (0.3, 1.0, 3.0):
         want = quadratic_form_cdf([1.0, 0.5, 0.2], r * r)
         assert abs(ball_probability(cov, r) - want) < 1e-12
         assert abs(ball_probability_gradient(cov[None], r)[0][0] - want) < 1e-12
+        # The unchecked route (the searches' loops) zeroes the same residues: the same bits.
+        assert unchecked_ball_probability(cov[None], r)[0] == ball_probability(cov, r)
 
 
 @pytest.mark.parametrize("k", [3, 11, 301])

@@ -375,9 +375,9 @@ def unchecked_ball_probability(cov: np.ndarray, radius: float) -> np.ndarray:
 
     For covariances the caller has built as sums ``J D Jᵀ`` with ``D ≥ 0`` (finite,
     symmetric and positive semi-definite by construction), in loops where the checks
-    cost more than the contour sum. Round-off negative eigenvalues are set to zero.
+    cost more than the contour sum. Round-off eigenvalues are zeroed as there.
     """
-    lam = np.maximum(np.linalg.eigvalsh(cov), 0.0)
+    lam = _round_off_zeroed(np.linalg.eigvalsh(cov))
     return _cdf_checked(lam, np.full(lam.shape[0], radius * radius))
 
 
@@ -499,7 +499,7 @@ def _round_off_zeroed(lam: np.ndarray) -> np.ndarray:
     """Eigenvalues (m, d) with round-off negatives set to zero and, for d > 10, the positive
     ones within eigvalsh's round-off of zero (``d ε λ_max``) as well: a rank-3 covariance of
     size 400 has ~397 residues near 1e-17, which would count as weights and stretch the
-    contour (see :func:`_positive_count`). Up to d = 10 the node count is fixed and the
+    contour (see :func:`_node_count`). Up to d = 10 the node count is fixed and the
     values are the same bits as before."""
     lam = np.maximum(lam, 0.0)
     d = lam.shape[-1]
