@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import warnings
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -179,20 +181,30 @@ def test_a_radius_whose_square_is_not_a_normal_float_is_refused(radius):
     assert ball_probability(cov, 1e-150).tolist() == [1.0, 1.0]
 
 
-@pytest.mark.parametrize("tiny", [1e-12, 1e-300])
-def test_weights_far_below_the_largest_count_as_little_as_zeros(tiny):
-    # Three unit weights beside 297 of ``tiny``: Q = χ²_3 + tiny · χ²_297, and
-    # P(χ²_297 > 600) < 1e-20, so P(Q ≤ x) lies in [F_3(x − 600 tiny) − 1e-20, F_3(x)].
-    # Counted as 300 weights, the contour had been stretched for them: 2e-7 off at 1e-12.
-    assert stats.chi2.sf(600.0, 297) < 1e-20
-    w = np.r_[np.ones(3), np.full(297, tiny)]
-    for x in (0.5, 3.0, 12.0):
-        p = quadratic_form_cdf(w, x)
-        assert stats.chi2.cdf(x - 600.0 * tiny, 3) - 1e-12 <= p <= stats.chi2.cdf(x, 3) + 1e-12
-    # A batch with a row of 300 equal weights (which needs the long contour) gives the same bits.
-    batch = quadratic_form_cdf(np.stack([w, np.ones(300)]), [12.0, 300.0])
-    assert batch[0] == quadratic_form_cdf(w, 12.0)
-    assert abs(batch[1] - stats.chi2.cdf(300.0, 300)) < 1e-11
+def _two_group_cdf(a: float, p: int, b: float, q: int, x: float) -> float:
+    """P(a χ²_p + b χ²_q ≤ x) by one-dimensional quadrature: an oracle independent of the
+    contour sum (the χ²_q CDF integrated against the χ²_p density)."""
+    from scipy import integrate
+
+    # s = t² takes the s^(p/2 − 1) singularity of the density out of the integrand.
+    top = math.sqrt(x / a)
+    f = lambda t: 2.0 * t * stats.chi2.pdf(t * t, p) * stats.chi2.cdf((x - a * t * t) / b, q) if t > 0 else (  # noqa: E731
+        2.0 / math.sqrt(2.0 * math.pi) * stats.chi2.cdf(x / b, q) if p == 1 else 0.0)
+    cuts = [top * u for u in (0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 0.999)]
+    return integrate.quad(f, 0.0, top, points=cuts, limit=500, epsabs=1e-15, epsrel=1e-13)[0]
+
+
+@pytest.mark.parametrize(("small", "count"), [(1e-2, 149), (1e-3, 149), (1e-3, 297), (1e-12, 297)])
+def test_one_weight_beside_many_small_ones_matches_a_quadrature_oracle(small, count):
+    # Many moderate weights add up to a shift of Q that a contour sized for one weight does
+    # not resolve: sized by the effective number of weights, (Σw)²/Σw², the contour gave
+    # P = 1 where it is 8.9e-4 (one unit weight beside 149 of 1e-3 at x = 0.1149). The
+    # bound is the documented one for such mixtures (up to 4e-7 measured).
+    w = np.r_[1.0, np.full(count, small)]
+    mean, sd = w.sum(), np.sqrt(2.0 * (w * w).sum())
+    for x in sorted({mean * 0.1, mean * 0.3, 0.1149, mean, mean + 2 * sd, mean + 5 * sd}):
+        want = _two_group_cdf(1.0, 1, small, count, x)
+        assert abs(quadratic_form_cdf(w, x) - want) < 5e-7, (x, want)
 
 
 def test_a_large_rank_three_covariance_is_its_three_eigenvalues():

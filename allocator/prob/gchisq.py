@@ -39,7 +39,12 @@ Error budget
   to k = 300 positive weights (9e-12 at 300, on 120 quantiles from 1e-9 to 1 − 1e-9;
   zeros are factors of exactly 1 and do not count). Beyond that the rounding below
   grows (5e-11 at k = 400, 1e-6 at 550) and the functions refuse the input rather
-  than answer wrongly.
+  than answer wrongly. Unequal weights beyond 10 fare worse where a few dominate many
+  small ones: one or three unit weights beside 20–297 weights of 1e-1 to 1e-12 came out
+  up to 4e-7 off (against mpmath's Talbot inversion at 50 digits and a quadrature
+  oracle), mostly in the upper tail; counting only the dominant weights is no cure, for
+  many moderate ones shift Q more than a contour sized for the few resolves (P = 1 for
+  8.9e-4). The searches' 3 × 3 covariances have N = 28 and errors near 1e-15.
 * rounding: at most about ``ε_mach Σ_k |c_k| / sin(arg z_k)^(k/2)``, because
   ``|1 + u z| ≥ sin(arg z)`` for ``u ≥ 0``; that is 5e-14 for k = 3.
 
@@ -86,21 +91,17 @@ _SYM_RTOL = 1e-9
 
 
 def _node_count(u: np.ndarray) -> np.ndarray:
-    """Contour points N per row of u (m, k), from the row's effective number of weights.
+    """Contour points N per row of u (m, k), from the row's positive weights k⁺.
 
-    N = 28 keeps the quadrature error near 1e-15 for k ≤ 10 weights. More equal weights
+    N = 28 keeps the quadrature error near 1e-15 for k⁺ ≤ 10. More equal weights
     concentrate Q around its mean, putting a branch point of order k/2 at z ≈ −k/2,
-    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k keeps it well
-    inside, measured against the χ²_k CDF up to k = 300. The k that matters is how many
-    weights Q's spread rests on, k_eff = (Σu)² / Σu² (k for k equal weights): zeros, and
-    weights far below the largest, are factors of about 1 and must not count, for counting
-    them stretches the contour, whose right end ``e^(0.17 N)`` must then cancel (three
-    unit weights beside 997 zeros had come out 0.19 off; beside 297 weights of 1e-12,
-    2e-7 off; beside 47 zeros in a batch with a row of 50 weights, 3e-11).
+    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k⁺ keeps it well
+    inside, measured against the χ²_k CDF up to k = 300. Zeros are factors of 1 and do not
+    count: counting them would stretch the contour, whose right end ``e^(0.17 N)`` must
+    then cancel (three unit weights beside 997 zeros had come out 0.19 off; beside 47 zeros
+    in a batch with a row of 50 weights, 3e-11).
     """
-    total = u.sum(axis=1)
-    square = np.einsum("ij,ij->i", u, u)
-    counts = np.divide(total * total, square, out=np.zeros_like(total), where=square > 0)
+    counts = np.count_nonzero(u, axis=1)
     n = np.ceil(20.0 + 6.0 * np.sqrt(counts)).astype(np.int64)
     return np.where(counts <= 10, 28, n + n % 2)
 
@@ -231,9 +232,10 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
     """CDF of a positive-weight generalized chi-square, ``P(Σ_i w_i Z_i² ≤ x)``.
 
     The ``Z_i`` are independent standard normals. Absolute error below 1e-12 for
-    any weights up to 20 positive ones (ratios of 10⁶ and exact zeros included) and
-    below 1e-11 up to 300, for any ``x``; see the module notes for the method and its
-    error budget.
+    any weights up to 10 positive ones and below 1e-12 up to 20 equal ones (ratios of
+    10⁶ and exact zeros included), below 1e-11 for up to 300 equal weights, and up to
+    about 4e-7 for beyond 10 unequal ones where a few dominate many small ones; see the
+    module notes for the method and its error budget.
 
     Parameters
     ----------
