@@ -130,9 +130,9 @@ def test_heavy_modules_arrive_on_first_use() -> None:
         "v = exact.cp.Variable(2)\n"
         "import cvxpy\n"
         "assert isinstance(v, cvxpy.Variable)\n"
-        "from allocator.prob import bounds\n"
+        "from allocator.synthesis import montecarlo\n"
         "import scipy.stats\n"
-        "assert bounds.stats.chi2 is scipy.stats.chi2\n"
+        "assert montecarlo.stats.chi2 is scipy.stats.chi2\n"
     )
     seen = _loaded(code.replace("\n", "\n        "))
     assert "cvxpy" in seen["heavy"] and "scipy.stats" in seen["heavy"]
