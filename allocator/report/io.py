@@ -194,6 +194,7 @@ class StagedFolder:
         self.out = Path(out)
         self.last = last
         self.path: Path | None = None
+        self._keep: Path | None = None  # where replaced files wait while the moves run
 
     def _fail(self, what: str) -> OutputFolderError:
         return OutputFolderError(f"output folder {str(self.out)!r}: {what}")
@@ -203,21 +204,30 @@ class StagedFolder:
             raise self._fail("found an empty path; allowed: a folder to create or to update")
         if self.out.exists() and not self.out.is_dir():
             raise self._fail("found an existing file; allowed: a folder to create or to update")
+        if self.out.is_symlink() and not self.out.exists():
+            # Checked here, before the run: the first move would fail only after all the work.
+            raise self._fail("found a symbolic link that leads nowhere; allowed: a folder to create or to update")
         home = self.out if self.out.is_dir() else _existing_ancestor(self.out.parent)
         if not home.is_dir():
             raise self._fail(f"found {str(home)!r} in its path, which is not a folder; allowed: a folder to create or to update")
         # Beside out (or in its nearest existing ancestor): renames stay on one file system.
         where = self.out.parent if self.out.parent.is_dir() else home
+        places = [where]
         if self.out.is_dir():
             # The new files go into the folder out leads to (through a link, or a mount
-            # point): staged on that folder's file system, beside it or, for a mount point,
-            # inside it (a link to another file system had failed with 'Invalid cross-device link').
+            # point), so they are staged on that folder's file system: beside out if that
+            # is the same one, else beside the folder, else inside it (a link to another
+            # file system had failed with 'Invalid cross-device link').
             real = Path(os.path.realpath(self.out))
-            where = real.parent if _same_device(real.parent, real) else real
-        try:
-            self.path = Path(tempfile.mkdtemp(prefix=f".{self.out.name or 'out'}.staging-", dir=where))
-        except OSError as exc:
-            raise self._fail(f"cannot be written in {str(where)!r} ({exc.strerror or exc})") from None
+            places = [p for p in (where, real.parent) if _same_device(p, real)] + [real]
+        for place in places:
+            try:
+                self.path = Path(tempfile.mkdtemp(prefix=f".{self.out.name or 'out'}.staging-", dir=place))
+                break
+            except OSError as exc:
+                error, where = exc, place
+        else:
+            raise self._fail(f"cannot be written in {str(where)!r} ({error.strerror or error})") from None
         return self.path
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -237,8 +247,10 @@ class StagedFolder:
         if not name:
             return ""
         path = Path(os.fsdecode(name))
-        if self.path is not None and path.is_relative_to(self.path):
-            path = self.out / path.relative_to(self.path)
+        for inner in (self.path, self._keep):
+            if inner is not None and path.is_relative_to(inner):
+                path = self.out / path.relative_to(inner)
+                break
         return f": {str(path)!r}"
 
     def _commit(self) -> None:
@@ -262,7 +274,7 @@ class StagedFolder:
         # (a full disk, a file system that refuses) puts back the files moved before it.
         # The copies (hard links, or copies) are all made before anything moves; a file of
         # which neither can be made is moved aside in its turn instead, which needs no space.
-        keep = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.previous-", dir=self.path.parent))
+        keep = self._keep = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.previous-", dir=self.path.parent))
         spots = {dst: keep / dst.relative_to(self.out) for _, dst in targets if os.path.lexists(dst)}
         copied: set[Path] = set()
         moved: list[tuple[Path, Path | None]] = []  # (destination, where its old file is kept)
