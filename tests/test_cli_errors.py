@@ -512,6 +512,26 @@ def test_ctrl_c_turned_into_another_error_by_an_extension_is_still_one_line(
         main(["check", "vmc_3axis"])
 
 
+def test_a_finished_command_ignores_signals_through_the_shutdown(monkeypatch: pytest.MonkeyPatch,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    # The interpreter puts the default handlers back while it shuts down: a Ctrl-C just after
+    # the output had killed the command (exit -2). The command's own process ignores them
+    # once its work is done; a program calling main in-process keeps its handlers.
+    from allocator.cli import interrupts
+
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert main(["check", "vmc_3axis"]) == 0
+        assert signal.getsignal(signal.SIGINT) is previous[signal.SIGINT]
+        monkeypatch.setattr(interrupts, "invoked_as_command", lambda: True)
+        assert main(["check", "vmc_3axis"]) == 0
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    capsys.readouterr()
+
+
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_signal_whose_exception_was_dropped_ends_the_run_at_the_next_step() -> None:
     # An exception raised by a signal handler while a finaliser runs is dropped by the
@@ -721,6 +741,51 @@ def test_a_mount_point_is_staged_inside_itself(tmp_path: Path, monkeypatch: pyte
         (stage / "new.txt").write_text("new\n")
     assert sorted(p.name for p in out.iterdir()) == ["new.txt", "old.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_a_link_on_the_same_file_system_is_staged_beside_the_link(tmp_path: Path) -> None:
+    # Beside the link, not beside the folder it leads to, whose parent may not be writable
+    # (a shared results folder): the same file system either way.
+    (tmp_path / "shared" / "results").mkdir(parents=True)
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "out").symlink_to(Path("..") / "shared" / "results")
+    with StagedFolder(tmp_path / "home" / "out") as stage:
+        assert stage.parent == tmp_path / "home"
+        (stage / "new.txt").write_text("new\n")
+    assert [p.name for p in (tmp_path / "shared" / "results").iterdir()] == ["new.txt"]
+    assert sorted(p.name for p in (tmp_path / "home").iterdir()) == ["out"]
+
+
+def test_a_dangling_link_as_output_folder_is_refused_before_the_run(tmp_path: Path) -> None:
+    (tmp_path / "out").symlink_to(tmp_path / "nowhere")
+    ran = []
+    with pytest.raises(OutputFolderError, match=r"found a symbolic link that leads nowhere"):
+        with StagedFolder(tmp_path / "out"):
+            ran.append(True)
+    assert ran == []
+
+
+def test_a_file_that_cannot_be_moved_aside_is_named_in_the_folder(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    # The error of the rename that moves an old file aside names its destination in the
+    # kept folder, which is gone by then: the message names the file in out instead.
+    from allocator.report import io as report_io
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.csv").write_text("old a\n")
+    _no_copies(monkeypatch)
+
+    def rename(src, dst):
+        raise OSError(errno.EACCES, "Permission denied", str(src), None, str(dst))
+
+    monkeypatch.setattr(report_io.os, "rename", rename)
+    with pytest.raises(OutputFolderError) as caught:
+        with StagedFolder(out) as stage:
+            (stage / "a.csv").write_text("new a\n")
+    message = str(caught.value)
+    assert message.endswith(f"cannot be written (Permission denied: {str(out / 'a.csv')!r})"), message
+    assert (out / "a.csv").read_text() == "old a\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
 def _no_copies(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -61,6 +61,13 @@ def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``allocator`` console script; returns the exit code."""
+    try:
+        return _main(argv)
+    finally:
+        interrupts.finished()
+
+
+def _main(argv: list[str] | None) -> int:
     with interrupts.handled():
         try:
             parser = build_parser()
@@ -77,7 +84,14 @@ def main(argv: list[str] | None = None) -> int:
                 warnings.simplefilter("default")
                 # Unclosed-file notes left by an interrupted import are for developers.
                 warnings.simplefilter("ignore", ResourceWarning)
-                return int(run_command(args) or 0)
+                code = int(run_command(args) or 0)
+            signum = interrupts.pending()
+            if signum is not None:
+                # A signal whose exception something caught on its way (cvxpy's solver probe
+                # takes an interrupted import for a missing solver and carries on): the run
+                # did not go as asked, so it ends as interrupted all the same.
+                return _signalled(signum)
+            return code
         except Exception as exc:
             signum = interrupts.pending()
             if signum is not None:  # the signal's exception, turned into this one on its way up

@@ -110,6 +110,19 @@ def leave(code: int) -> int:
     os._exit(code)
 
 
+def finished() -> None:
+    """The command has done its work: Ctrl-C or SIGTERM from now on change nothing.
+
+    The interpreter puts the default handlers back while it shuts down, so a signal in that
+    last moment killed a command whose output was complete (exit −2). An ignored signal
+    stays ignored through the shutdown. Only in the ``allocator`` process itself.
+    """
+    if not invoked_as_command() or threading.current_thread() is not threading.main_thread():
+        return
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def _startup_signal(signum: int, frame: object) -> None:
     # Nothing is written yet while the libraries load: leave at once, with one line.
     sys.stderr.write(f"allocator: {'interrupted' if signum == signal.SIGINT else 'terminated'}\n")
