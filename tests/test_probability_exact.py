@@ -181,6 +181,19 @@ def test_a_radius_whose_square_is_not_a_normal_float_is_refused(radius):
     assert ball_probability(cov, 1e-150).tolist() == [1.0, 1.0]
 
 
+def test_a_subnormal_argument_gives_the_probability_of_its_scale():
+    # 2 / x overflows below x ≈ 1.1e-308: Z² ≤ 1e10 (weights 1e-320, x 1e-310) had come out 0.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = quadratic_form_cdf(np.array([[1e-320], [1.0], [3e-321]]), [1e-310, 1.0, 3e-321])
+    assert got[0] == pytest.approx(1.0, abs=1e-12)
+    assert got[1] == pytest.approx(stats.chi2.cdf(1.0, 1), abs=1e-13)
+    assert got[2] == pytest.approx(stats.chi2.cdf(1.0, 1), abs=1e-2)  # 3e-321 is subnormal: ratio to ~1 %
+    assert quadratic_form_cdf([1e-320], 1e-310) == got[0]
+
+
 def _two_group_cdf(a: float, p: int, b: float, q: int, x: float) -> float:
     """P(a χ²_p + b χ²_q ≤ x) by one-dimensional quadrature: an oracle independent of the
     contour sum (the χ²_q CDF integrated against the χ²_p density)."""

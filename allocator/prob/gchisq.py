@@ -85,6 +85,9 @@ of 1e-200 had ended in a ZeroDivisionError in the gradient, 1e-160 in NaN)."""
 # Positive weights (eigenvalues) a form may have: the error bound is measured to here.
 _K_MAX = 300
 
+# Below this x, 2 / x overflows (the smallest normal float times 2 / max).
+_X_TINY = 2.0 / np.finfo(float).max
+
 # Relative size of the negative eigenvalues and asymmetry that round-off can explain.
 _PSD_RTOL = 1e-10
 _SYM_RTOL = 1e-9
@@ -208,8 +211,19 @@ def _cdf_one(w: np.ndarray, x: float) -> float:
         return 1.0 if x >= 0.0 else 0.0
     if x <= 0.0 or 2.0 * w_max > _U_MAX * x:
         return 0.0
-    value = float(_contour_sum((2.0 / x) * w[None, :])[0])
+    value = float(_contour_sum(_scaled(w[None, :], np.array([x])))[0])
     return min(max(value, 0.0), 1.0)
+
+
+def _scaled(w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``u = 2 w / x`` per row: as ``(2 / x) w``, except where ``2 / x`` overflows (a
+    subnormal x), there ``(2 w) / x`` (``quadratic_form_cdf([1e-320], 1e-310)`` had been 0)."""
+    with np.errstate(over="ignore"):  # the overflowing rows are done again below
+        u = (2.0 / x)[:, None] * w
+    tiny = x < _X_TINY
+    if tiny.any():
+        u[tiny] = (2.0 * w[tiny]) / x[tiny, None]
+    return u
 
 
 def _cdf_checked(w: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -220,11 +234,9 @@ def _cdf_checked(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     out = np.where(degenerate & (x >= 0.0), 1.0, 0.0)
     live = ~degenerate & (x > 0.0) & ~_beyond_range(w_max, x)
     if live.all():
-        u = (2.0 / x)[:, None] * w
-        return np.clip(_contour_sum(u), 0.0, 1.0)
+        return np.clip(_contour_sum(_scaled(w, x)), 0.0, 1.0)
     if live.any():
-        u = (2.0 / x[live])[:, None] * w[live]
-        out[live] = np.clip(_contour_sum(u), 0.0, 1.0)
+        out[live] = np.clip(_contour_sum(_scaled(w[live], x[live])), 0.0, 1.0)
     return out
 
 
