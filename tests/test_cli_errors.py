@@ -771,9 +771,7 @@ def test_a_file_that_cannot_be_moved_aside_is_named_in_the_folder(tmp_path: Path
     # kept folder, which is gone by then: the message names the file in out instead.
     from allocator.report import io as report_io
 
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "a.csv").write_text("old a\n")
+    out = _folder_with_old_a(tmp_path)
     _no_copies(monkeypatch)
 
     def rename(src, dst):
@@ -786,6 +784,14 @@ def test_a_file_that_cannot_be_moved_aside_is_named_in_the_folder(tmp_path: Path
     message = str(caught.value)
     assert message.endswith(f"cannot be written (Permission denied: {str(out / 'a.csv')!r})"), message
     assert (out / "a.csv").read_text() == "old a\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def _folder_with_old_a(tmp_path: Path) -> Path:
+    """An output folder holding one earlier result, a.csv."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.csv").write_text("old a\n")
+    return out
 
 
 def _no_copies(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -803,9 +809,7 @@ def test_a_file_that_cannot_be_copied_is_moved_aside_and_put_back(tmp_path: Path
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     # Without a copy the move used to go ahead as a plain rename, and a later failure lost
     # the old file; now the old file itself waits beside the folder until the moves are done.
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "a.csv").write_text("old a\n")
+    out = _folder_with_old_a(tmp_path)
     _no_copies(monkeypatch)
     _failing_move(monkeypatch, lambda src, dst: dst.endswith("b.csv") and ".staging-" in src)
     with pytest.raises(OutputFolderError, match=r"No space left on device: '.*out/b.csv'\)$"):

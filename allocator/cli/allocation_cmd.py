@@ -13,7 +13,8 @@ from ..errors import AllocatorError
 from .parser import parse_float, parse_int
 from .common import (
     DEFAULT_RADIUS, DEFAULT_TARGET,
-    add_angle_limit, add_grid, add_model, add_scheduler, add_output, angle_limit_from_args, emit, load, parse_grid, parse_pose,
+    add_angle_limit, add_grid, add_model, add_scheduler, add_output, angle_limit_from_args, emit, load, machine_pose,
+    parse_grid, parse_pose,
 )
 
 # The searches, figures and synthesis load on first use, so that the parser (built for
@@ -94,15 +95,12 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
-def _check_inputs(machine, args: argparse.Namespace, poses) -> None:
+def _check_inputs(machine, args: argparse.Namespace) -> None:
     """Names in --pose and --reference exist: checked before any search starts."""
     from allocator.model.tolerances import resolve_grades
 
-    for text, pose in zip(args.pose or [], poses or []):
-        try:
-            machine.pose_vector(pose)
-        except AllocatorError as exc:
-            raise AllocatorError(f"--pose {text!r}: {exc}") from None
+    for text in args.pose or []:
+        machine_pose(machine, text)
     if args.reference:
         resolve_grades(machine, args.reference)
 
@@ -145,7 +143,7 @@ def run_allocate(args: argparse.Namespace) -> int:
     theta = angle_limit_from_args(args)
     poses = _poses(args)
     stations = _stations(machine, args)
-    _check_inputs(machine, args, poses)
+    _check_inputs(machine, args)
     if not 1 <= args.workers <= MAX_WORKERS:
         raise AllocatorError(f"--workers: found {args.workers}; allowed: a whole number of processes from 1 to {MAX_WORKERS}")
     # Only the tangent search has helpers; the default (the persistent master, whose cuts
@@ -331,7 +329,7 @@ def run_pareto(args: argparse.Namespace) -> int:
         stations = [s.name for s in machine.stations]
     reference = args.reference or next(iter(machine.schemes))
     poses = _poses(args)
-    _check_inputs(machine, args, poses)
+    _check_inputs(machine, args)
     if stations is None:
         stations = [critical(reference).station]
     if poses is None:

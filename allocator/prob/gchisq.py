@@ -218,11 +218,12 @@ def _cdf_one(w: np.ndarray, x: float) -> float:
 def _scaled(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``u = 2 w / x`` per row: as ``(2 / x) w``, except where ``2 / x`` overflows (a
     subnormal x), there ``(2 w) / x`` (``quadratic_form_cdf([1e-320], 1e-310)`` had been 0)."""
+    tiny = x < _X_TINY
+    if not tiny.any():
+        return (2.0 / x)[:, None] * w
     with np.errstate(over="ignore"):  # the overflowing rows are done again below
         u = (2.0 / x)[:, None] * w
-    tiny = x < _X_TINY
-    if tiny.any():
-        u[tiny] = (2.0 * w[tiny]) / x[tiny, None]
+    u[tiny] = (2.0 * w[tiny]) / x[tiny, None]
     return u
 
 
@@ -445,7 +446,7 @@ def ball_probability(cov: object, radius: object) -> float | np.ndarray:
     AllocatorError
         On non-finite entries, a non-square or asymmetric matrix, a negative
         eigenvalue beyond round-off, more than 300 positive eigenvalues (for ``d > 10``,
-        those within ``d ε λ_max`` of zero count as zero), or a radius that is not > 0.
+        those within ``d ε λ_max`` of zero count as zero), or a radius below :data:`RADIUS_MIN`.
     """
     func = "ball_probability"
     s = finite_array("cov", cov, func)

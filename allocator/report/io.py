@@ -291,12 +291,12 @@ class StagedFolder:
                         d.mkdir()
                         made.append(d)
                 spot = spots.get(dst)
-                if spot is not None and dst not in copied:
+                aside = spot is not None and dst not in copied
+                if aside:
                     os.rename(dst, spot)  # no copy: the old file itself waits in `keep`
                     moved.append((dst, spot))  # to go back even if the move below fails
-                    os.replace(src, dst)
-                else:
-                    os.replace(src, dst)
+                os.replace(src, dst)
+                if not aside:
                     moved.append((dst, spot))
         except OSError as exc:
             stuck = []
