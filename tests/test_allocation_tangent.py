@@ -348,7 +348,7 @@ def test_rows_over_aux_columns_give_the_bounds_of_the_one_hot_rows(variant: str,
                 assert lp.compressed["hull"].all()  # a component's variances scale by grade
             root = lp.bound(lo0, hi0, 8)
             # The same rows in both forms: the separation adds cuts at the LP points found.
-            values[sparse] = [root[0]] + [lp.probe(lo, hi) for lo, hi in boxes]
+            values[sparse] = [root[0]] + [lp.probe(lo, hi)[0] for lo, hi in boxes]
         got, want = np.array(values[True]), np.array(values[False])
         finite = np.isfinite(want)
         assert np.array_equal(finite, np.isfinite(got)) and np.array_equal(np.isinf(got), np.isinf(want))
@@ -375,7 +375,7 @@ def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
                     continue
                 flo, fhi = lo.copy(), hi.copy()
                 flo[j] = fhi[j] = g
-                got = lp.probe(flo, fhi)
+                got = lp.probe(flo, fhi)[0]
                 assert got >= value + forced[col] - 1e-6 * max(1.0, abs(value)), f"seed {seed}, {j}, {g}"
                 checked += 1
                 held += bool(forced[col] > reduced[col] + 1e-9)
@@ -383,6 +383,46 @@ def test_forcing_costs_bound_the_lp_of_every_forced_grade() -> None:
     assert held >= 5  # grades held at 1 add to the others' forcing costs
 
 
+
+def test_a_box_started_from_its_probe_bounds_its_points_and_skips_one_solve() -> None:
+    """``bound(start=...)`` against every passing point of random boxes, and the solves it saves."""
+    from allocator.allocation import branching
+
+    checked = outside = 0
+    for seed in range(10):
+        problem = random_problem(9600 + seed, n_parameters=(8, 14), n_components=(3, 5), n_grades=(3, 6),
+                                 n_constraints=(1, 3), monotone_costs=True, infeasible_fraction=0.0)
+        lp = branching._CutLP(problem, problem.tightest())
+        lo0, hi0 = problem.tightest(), np.array(problem.n_grades) - 1
+        lp.bound(lo0, hi0, 2)
+        rng = np.random.default_rng(seed)
+        for _ in range(6):
+            lo = np.minimum(lo0 + rng.integers(0, 2, problem.n_components), hi0)
+            hi = np.maximum(hi0 - rng.integers(0, 3, problem.n_components), lo)
+            value, start = lp.probe(lo, hi)
+            if start is None:
+                continue
+            solves = lp.solves
+            again = lp.bound(lo, hi, 0, start=start)
+            assert lp.solves == solves and again[0] == value  # no solve: the probe's optimum itself
+            assert np.array_equal(again[1], start[1]) and np.array_equal(again[2], start[2])
+            deeper = lp.bound(lo, hi, 3, start=start)
+            assert deeper[0] >= value - 1e-9 * max(1.0, abs(value))  # rows are only added here
+            points = np.array(list(itertools.product(*[range(a, b + 1) for a, b in zip(lo, hi)])))
+            ok = problem.meets_target(points)
+            if ok.any():
+                assert deeper[0] <= float(problem.cost(points[ok]).min()) + 1e-9, f"seed {seed}"
+            checked += 1
+            # A start whose weight lies on a grade the box no longer holds is not used by expand.
+            j = int(np.argmax(hi - lo))
+            shrunk = lo.copy()
+            support = np.flatnonzero(start[1][problem.offsets[j]:problem.offsets[j + 1]] > 1e-9)
+            if support.min() < hi[j]:
+                shrunk[j] = support.min() + 1
+                assert not branching._within(start[1], shrunk, hi, problem.offsets)
+                outside += 1
+            assert branching._within(start[1], lo, hi, problem.offsets)
+    assert checked >= 30 and outside >= 5
 def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> None:
     """``_cheapest_passing`` against a plain loop over every point of random boxes."""
     from allocator.allocation import branching
@@ -461,6 +501,6 @@ def test_an_enumeration_stopped_at_the_deadline_leaves_its_box_open() -> None:
     assert expander._cheapest_passing(lo, hi, np.inf, deadline=0.0) == (None, False)
     point, finished = expander._cheapest_passing(lo, hi, np.inf)
     assert finished and point is not None
-    children, found = expander.expand((1.5, lo, hi, 2, False), np.inf, False, deadline=0.0)
+    children, found = expander.expand((1.5, lo, hi, 2, False, None), np.inf, False, deadline=0.0)
     assert not found and len(children) == 1 and children[0][0] == 1.5
     assert np.array_equal(children[0][1], lo) and np.array_equal(children[0][2], hi)

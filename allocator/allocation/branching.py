@@ -53,6 +53,8 @@ from allocator.errors import SolverError
 __all__ = ["tangent_search"]
 
 Progress = Callable[[dict], None]
+Solution = tuple[float, np.ndarray, np.ndarray]
+"""An LP optimum: HiGHS's objective value, the one-hot point and its reduced costs."""
 
 # Relative margin taken off HiGHS's LP objective (its feasibility tolerances are 1e-7).
 _LP_TOLERANCE = 1e-7
@@ -258,30 +260,38 @@ class _CutLP(OneHotLP):
             self.dropped += len(drop)
         self.idle = idle
 
-    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int, deadline: float = math.inf
-              ) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
+    def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int, deadline: float = math.inf,
+              start: Solution | None = None) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
         """LP bound over the box, its optimum and reduced costs; ``None`` when no point of the box meets the rows.
 
         When HiGHS ends without an optimum the bound is ``-inf`` and there is no optimum.
-        Separation stops at ``deadline`` (a ``time.perf_counter()`` value).
+        Separation stops at ``deadline`` (a ``time.perf_counter()`` value). ``start`` is an
+        optimum of this LP over the box (or over a box containing it, with rows since
+        added or dropped), as :meth:`probe` returns it: its point lies in the box, so
+        separation starts there instead of with a solve.
         """
         self.restrict(lo, hi)
         ms = self.hs.HighsModelStatus
         x = None
         value = -math.inf
         for round_ in range(rounds + 1):
-            self.h.run()
-            self.solves += 1
-            status = self.h.getModelStatus()
-            if status == ms.kInfeasible:
-                return None
-            if status != ms.kOptimal:
-                return -math.inf, None, None
-            value = float(self.h.getInfo().objective_function_value)
-            sol = self.h.getSolution()
-            x = np.asarray(sol.col_value)[:self.n].copy()
-            reduced = np.asarray(sol.col_dual)[:self.n].copy()
-            self._purge()
+            if round_ == 0 and start is not None:
+                # Every row, added or dropped since, is valid, so the start's value and
+                # reduced costs bound the box as they did the probed one.
+                value, x, reduced = start
+            else:
+                self.h.run()
+                self.solves += 1
+                status = self.h.getModelStatus()
+                if status == ms.kInfeasible:
+                    return None
+                if status != ms.kOptimal:
+                    return -math.inf, None, None
+                value = float(self.h.getInfo().objective_function_value)
+                sol = self.h.getSolution()
+                x = np.asarray(sol.col_value)[:self.n].copy()
+                reduced = np.asarray(sol.col_dual)[:self.n].copy()
+                self._purge()
             if round_ == rounds or time.perf_counter() >= deadline:
                 break
             found = self._boundary_cuts(x)
@@ -291,11 +301,12 @@ class _CutLP(OneHotLP):
                 self._add(a, b, "tangent")
         return value - _LP_TOLERANCE * max(1.0, abs(value)), x, reduced
 
-    def probe(self, lo: np.ndarray, hi: np.ndarray) -> float:
-        """The LP bound over a box with the rows as they are (no separation).
+    def probe(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, Solution | None]:
+        """The LP bound over a box with the rows as they are (no separation), and its optimum.
 
-        ``inf`` when no point of the box meets the rows, ``-inf`` when HiGHS ends without
-        an optimum.
+        The bound is ``inf`` when no point of the box meets the rows, ``-inf`` when HiGHS
+        ends without an optimum; the optimum (value, point, reduced costs, as
+        :meth:`bound` takes it for ``start``) is ``None`` then.
         """
         self.restrict(lo, hi)
         self.h.run()
@@ -303,11 +314,14 @@ class _CutLP(OneHotLP):
         ms = self.hs.HighsModelStatus
         status = self.h.getModelStatus()
         if status == ms.kInfeasible:
-            return math.inf
+            return math.inf, None
         if status != ms.kOptimal:
-            return -math.inf
+            return -math.inf, None
         value = float(self.h.getInfo().objective_function_value)
-        return value - _LP_TOLERANCE * max(1.0, abs(value))
+        sol = self.h.getSolution()
+        x = np.asarray(sol.col_value)[:self.n].copy()
+        reduced = np.asarray(sol.col_dual)[:self.n].copy()
+        return value - _LP_TOLERANCE * max(1.0, abs(value)), (value, x, reduced)
 
     @property
     def rows(self) -> int:
@@ -327,6 +341,13 @@ def _forcing_costs(x: np.ndarray, reduced: np.ndarray, offsets: np.ndarray) -> n
     return reduced + np.repeat(np.add.reduceat(held, offsets[:-1]), np.diff(offsets))
 
 
+def _within(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, offsets: np.ndarray) -> bool:
+    """Whether the one-hot point ``x`` puts weight only on grades of the box ``lo … hi``."""
+    grade = np.arange(len(x)) - np.repeat(offsets[:-1], np.diff(offsets))
+    inside = (grade >= np.repeat(lo, np.diff(offsets))) & (grade <= np.repeat(hi, np.diff(offsets)))
+    return not (x[~inside] > 1e-9).any()
+
+
 def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray:
     """Per component, the LP's mean absolute cost deviation from its mean cost.
 
@@ -343,9 +364,10 @@ def _bar(incumbent: float) -> float:
     return incumbent - _CLOSE * max(1.0, abs(incumbent)) if math.isfinite(incumbent) else incumbent
 
 
-Box = tuple[float, np.ndarray, np.ndarray, int, bool]
-"""An open box: bound, ``lo``, ``hi``, separation rounds, and whether ``lo`` moved since
-its last reduction (the reduction depends on ``lo`` only, so a child that keeps it skips it)."""
+Box = tuple[float, np.ndarray, np.ndarray, int, bool, "Solution | None"]
+"""An open box: bound, ``lo``, ``hi``, separation rounds, whether ``lo`` moved since its
+last reduction (the reduction depends on ``lo`` only, so a child that keeps it skips it),
+and the LP optimum its strong-branching probe found (``None`` if none)."""
 
 
 class _Expander:
@@ -407,7 +429,7 @@ class _Expander:
         """
         problem, lp, passes = self.problem, self.lp, self.passes
         J, offsets, costs = problem.n_components, problem.offsets, problem.costs
-        bound, lo, hi, rounds, moved = box
+        bound, lo, hi, rounds, moved, start = box
         lo, hi = lo.copy(), hi.copy()
         children: list[Box] = []
         found: list[np.ndarray] = []
@@ -427,14 +449,16 @@ class _Expander:
             if point is not None:
                 consider(point)
             elif not finished:
-                children.append((bound, lo, hi, rounds, False))  # stays open at the time limit
+                children.append((bound, lo, hi, rounds, False, None))  # stays open at the time limit
             return children, found
         inside = (self.grade_range[None, :] >= lo[:, None]) & (self.grade_range[None, :] <= hi[:, None])
         x_cheap = np.argmin(np.where(inside, self.plain, np.inf), axis=1).astype(np.int64)
         if passes(x_cheap[None, :])[0]:
             consider(x_cheap)  # the box's least cost
             return children, found
-        out = lp.bound(lo, hi, rounds, deadline)
+        if start is not None and not _within(start[1], lo, hi, offsets):
+            start = None  # the reduction moved the box off the probe's optimum
+        out = lp.bound(lo, hi, rounds, deadline, start)
         if out is None:
             return children, found
         lp_value, x, reduced = out
@@ -449,7 +473,8 @@ class _Expander:
             left_hi, right_lo = hi.copy(), lo.copy()
             left_hi[j] = right_lo[j] = int(lo[j] + hi[j]) // 2
             right_lo[j] += 1
-            return [(value, lo, left_hi, _NODE_ROUNDS, False), (value, right_lo, hi, _NODE_ROUNDS, True)], found
+            return [(value, lo, left_hi, _NODE_ROUNDS, False, None),
+                    (value, right_lo, hi, _NODE_ROUNDS, True, None)], found
         # Reduced-cost fixing: forcing a grade that the LP leaves at 0 raises the LP bound
         # by at least its forcing cost (its reduced cost plus that of the grade it displaces
         # from 1, _forcing_costs); grades that would reach the incumbent leave the range
@@ -483,7 +508,7 @@ class _Expander:
                 for k in np.flatnonzero(y > lo):
                     child_hi = hi.copy()
                     child_hi[k] = y[k] - 1
-                    children.append((value, lo.copy(), child_hi, _NODE_ROUNDS, lo_moved or not first))
+                    children.append((value, lo.copy(), child_hi, _NODE_ROUNDS, lo_moved or not first, None))
                     lo[k] = y[k]
                     first = False
                 return children, found
@@ -505,15 +530,16 @@ class _Expander:
             split = min(max(int(math.floor(mean)), int(lo[j])), int(hi[j]) - 1)
             left_hi, right_lo = hi.copy(), lo.copy()
             left_hi[j], right_lo[j] = split, split + 1
-            left, right = lp.probe(lo, left_hi), lp.probe(right_lo, hi)
+            (left, left_start), (right, right_start) = lp.probe(lo, left_hi), lp.probe(right_lo, hi)
             score = max(min(left, 1e300) - lp_value, 1e-12) * max(min(right, 1e300) - lp_value, 1e-12)
             if score > best_score:
-                best_score, choice = score, (left_hi, right_lo, left, right)
-        left_hi, right_lo, left, right = choice
+                best_score, choice = score, (left_hi, right_lo, left, right, left_start, right_start)
+        left_hi, right_lo, left, right, left_start, right_start = choice
+        # The children start from the probes' optima: their first separation needs no solve.
         if not close(left):
-            children.append((max(value, left), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved))
+            children.append((max(value, left), lo.copy(), left_hi, _NODE_ROUNDS, lo_moved, left_start))
         if not close(right):
-            children.append((max(value, right), right_lo, hi.copy(), _NODE_ROUNDS, True))
+            children.append((max(value, right), right_lo, hi.copy(), _NODE_ROUNDS, True, right_start))
         return children, found
 
     def stats(self) -> tuple[int, dict[str, int], int]:
@@ -572,11 +598,11 @@ def tangent_search(
     def close(bound: float) -> bool:
         return bound >= _bar(best_cost)
 
-    heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool]] = []
+    heap: list[tuple[float, int, np.ndarray, np.ndarray, int, bool, Solution | None]] = []
     tie = itertools.count()
     # Every assignment costs at least the sum of the components' cheapest grades.
     floor = float(sum(problem.cost_floors().tolist()))
-    heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True))
+    heap.append((floor, next(tie), problem.tightest(), n_grades - 1, _ROOT_ROUNDS, True, None))
     deadline = start + time_limit
     nodes = 0
     next_repair, interval, repairing = 1, _REPAIR_EVERY, False
@@ -600,7 +626,7 @@ def tangent_search(
                 break
             batch: list[tuple[Box, bool]] = []
             while heap and len(batch) < (1 if pool is None else pool.size + 1):
-                bound, _, lo, hi, rounds, moved = heapq.heappop(heap)
+                bound, _, lo, hi, rounds, moved, start_ = heapq.heappop(heap)
                 if close(bound):
                     heap.clear()  # best bound first: every other box is closed too
                     break
@@ -609,7 +635,7 @@ def tangent_search(
                 if repair:
                     next_repair = nodes + interval
                     repairing = True
-                batch.append(((bound, lo, hi, rounds, moved), repair))
+                batch.append(((bound, lo, hi, rounds, moved, start_), repair))
             if not batch:
                 break
             if pool is not None:
