@@ -423,6 +423,50 @@ def test_a_box_started_from_its_probe_bounds_its_points_and_skips_one_solve() ->
                 outside += 1
             assert branching._within(start[1], lo, hi, problem.offsets)
     assert checked >= 30 and outside >= 5
+
+
+def test_boundary_cuts_from_a_box_corner_cut_off_the_lp_point_and_keep_every_passing_point() -> None:
+    """Rows from the segment between a passing box corner and a failing LP point, against enumeration."""
+    from allocator.allocation import branching
+
+    cut_off = 0
+    for seed in range(10):
+        problem = random_problem(9700 + seed, n_parameters=(6, 12), n_components=(3, 5), n_grades=(3, 6),
+                                 n_constraints=(1, 3), monotone_costs=True, infeasible_fraction=0.0)
+        lp = branching._CutLP(problem, problem.tightest(), tangent_rows=False)
+        tc = lp.tangent
+        points = np.array(list(itertools.product(*[range(n) for n in problem.n_grades])))
+        passing = points[problem.meets_target(points)]
+        onehots = np.stack([tc.onehot(p) for p in passing])
+        rng = np.random.default_rng(seed)
+        for _ in range(6):
+            lo = np.minimum(problem.tightest() + rng.integers(0, 2, problem.n_components),
+                            np.array(problem.n_grades) - 1)
+            if not problem.meets_target(lo):
+                continue
+            value, start = lp.probe(lo, np.array(problem.n_grades) - 1)
+            if start is None:
+                continue
+            x = start[1]
+            corner = tc.onehot(lo)
+            phi = float((tc.log_values(corner) - tc.log_target).min())
+            rows = lp._boundary_cuts(x, corner, phi)
+            failing = (tc.log_values(x) - tc.log_target).min() < -1e-6
+            if failing:
+                assert rows, f"seed {seed}: a failing LP point gets no row"
+                # The segment's boundary point, by bisection: the rows touch the feasible set there.
+                t0, t1 = 0.0, 1.0
+                for _ in range(60):
+                    mid = 0.5 * (t0 + t1)
+                    ok = (tc.log_values((1 - mid) * corner + mid * x) - tc.log_target).min() >= 0
+                    t0, t1 = (mid, t1) if ok else (t0, mid)
+                edge = (1 - t1) * corner + t1 * x
+            for a, b in rows:
+                assert (onehots @ a <= b + 1e-9).all(), f"seed {seed}: a row cuts off a passing point"
+                if a @ x > b:
+                    cut_off += 1
+                    assert a @ edge >= b - 0.05 * (a @ x - b), f"seed {seed}: a row far from the boundary"
+    assert cut_off >= 20
 def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> None:
     """``_cheapest_passing`` against a plain loop over every point of random boxes."""
     from allocator.allocation import branching

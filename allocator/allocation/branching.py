@@ -13,7 +13,7 @@ satisfies:
   price a mixture of grades by the mean variance, which the tangent cuts do not.
 
 Together they bound a box of grade ranges from below. New tangent cuts are placed at
-the boundary point between the tightest assignment (deep inside the feasible set) and the
+the boundary point between the box's tightest corner (inside the feasible set) and the
 LP optimum (Kronqvist, Lundell & Westerlund 2016, extended supporting hyperplanes), which
 touches the feasible set and so cuts deeper than the tangent at the LP point.
 
@@ -69,7 +69,7 @@ _VIOLATION = 1e-7
 _ROOT_ROUNDS = 30
 _NODE_ROUNDS = 2
 # Points per batched grid, and grids, when bracketing the boundary on the segment
-# tightest → LP point (5 or 15 points, or 3 grids of 5, took 2–50 % longer on 20 × 6).
+# tightest corner → LP point (5 or 15 points, or 3 grids of 5, took 2–50 % longer on 20 × 6).
 _LINE_POINTS = 9
 _LINE_GRIDS = 2
 # A row, tangent or hull, slack for this many consecutive solves is dropped. (Dropping
@@ -127,8 +127,6 @@ class _CutLP(OneHotLP):
         self.dropped = 0
         for row in hull_rows(problem, incumbent):
             self._add(row, 1.0 + _SLACK, "hull")
-        self.tight = self.tangent.onehot(problem.tightest())
-        self.phi_tight = float((self.tangent.log_values(self.tight) - self.tangent.log_target).min())
         if tangent_rows:
             for a, b in self.tangent.cuts(self.tangent.onehot(incumbent), violated_only=False):
                 self._add(a, b, "tangent")
@@ -219,14 +217,17 @@ class _CutLP(OneHotLP):
         self.idle = np.append(self.idle, 0)
         self.added[kind] += 1
 
-    def _boundary_cuts(self, x: np.ndarray) -> list[tuple[np.ndarray, float]]:
-        """Tangent cuts at the boundary point between the tightest assignment and ``x``."""
+    def _boundary_cuts(self, x: np.ndarray, inner: np.ndarray, phi_0: float) -> list[tuple[np.ndarray, float]]:
+        """Tangent cuts at the boundary point between the one-hot ``inner`` and ``x``.
+
+        ``phi_0`` is the smallest group value ``log P − log p`` at ``inner``; where it is
+        not positive, the cuts are taken at ``x`` itself.
+        """
         tc = self.tangent
         phi_x = tc.log_values(x) - tc.log_target
         failing = np.flatnonzero(phi_x < 0)
         if phi_x.min() >= -_VIOLATION:
             return []
-        phi_0 = self.phi_tight
         if phi_0 <= 0:
             return tc.cuts(x, tolerance=_VIOLATION)
         # φ(t) = min over groups of log P − log p at (1 − t) tight + t x is concave in t
@@ -236,12 +237,12 @@ class _CutLP(OneHotLP):
         lo, hi = phi_0 / (phi_0 - float(phi_x.min())), 1.0
         for _ in range(_LINE_GRIDS):
             t = np.linspace(lo, hi, _LINE_POINTS + 2)[1:-1]
-            pts = (1.0 - t)[:, None] * self.tight[None, :] + t[:, None] * x[None, :]
+            pts = (1.0 - t)[:, None] * inner[None, :] + t[:, None] * x[None, :]
             ok = tc.meets(pts, failing)
             fail = np.flatnonzero(~ok)  # concave along the segment: the passing t are a prefix
             first = int(fail[0]) if len(fail) else len(t)
             lo, hi = (float(t[first - 1]) if first > 0 else lo), (float(t[first]) if first < len(t) else hi)
-        point = (1.0 - hi) * self.tight + hi * x
+        point = (1.0 - hi) * inner + hi * x
         # Cuts of every group active there (the boundary point fails by a hair).
         return tc.cuts(point, tolerance=0.0, groups=failing) or tc.cuts(x, tolerance=_VIOLATION, groups=failing)
 
@@ -274,6 +275,7 @@ class _CutLP(OneHotLP):
         ms = self.hs.HighsModelStatus
         x = None
         value = -math.inf
+        inner: tuple[np.ndarray, float] | None = None
         for round_ in range(rounds + 1):
             if round_ == 0 and start is not None:
                 # Every row, added or dropped since, is valid, so the start's value and
@@ -294,7 +296,16 @@ class _CutLP(OneHotLP):
                 self._purge()
             if round_ == rounds or time.perf_counter() >= deadline:
                 break
-            found = self._boundary_cuts(x)
+            if inner is None:
+                # The segment starts at the box's tightest corner, which passes (the box
+                # was reduced): its boundary point lies in the box, near the points the
+                # box still has to rule out. (From the tightest assignment of the whole
+                # problem instead: 20 x 6, seeds 0-19 at 30 s, 51.7 against 49.5 s in all,
+                # seeds 0, 2, 6, 7, 12 37.4 against 32.6 s; 20 x 24, seeds 0-9 at 15 s,
+                # 42.0 against 37.2 s; 40 x 24, seeds 0-3 at 10 s, mean gap 3.2 % against 3.1 %.)
+                corner = self.tangent.onehot(lo)
+                inner = corner, float((self.tangent.log_values(corner) - self.tangent.log_target).min())
+            found = self._boundary_cuts(x, *inner)
             if not found:
                 break
             for a, b in found:
