@@ -282,9 +282,8 @@ class _CutLP(OneHotLP):
                 # reduced costs bound the box as they did the probed one.
                 value, x, reduced = start
             else:
-                self.h.run()
+                status = self.solve()
                 self.solves += 1
-                status = self.h.getModelStatus()
                 if status == ms.kInfeasible:
                     return None
                 if status != ms.kOptimal:
@@ -320,10 +319,9 @@ class _CutLP(OneHotLP):
         :meth:`bound` takes it for ``start``) is ``None`` then.
         """
         self.restrict(lo, hi)
-        self.h.run()
+        status = self.solve()
         self.solves += 1
         ms = self.hs.HighsModelStatus
-        status = self.h.getModelStatus()
         if status == ms.kInfeasible:
             return math.inf, None
         if status != ms.kOptimal:

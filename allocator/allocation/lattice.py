@@ -101,11 +101,33 @@ class OneHotLP:
         self.cols = np.arange(n, dtype=np.int32)
         self.flat_grade = np.concatenate([np.arange(g) for g in problem.n_grades])
         self.flat_comp = np.repeat(np.arange(problem.n_components), problem.n_grades)
+        self.retries = 0  # cold restarts after an undecided warm start (see solve)
         self.h = h = _search._new_highs()
+        # Devex pricing in the dual simplex: these LPs are re-solved thousands of times from
+        # the last basis, a few pivots each, where HiGHS's default (steepest edge) spends more
+        # on its weights than it saves in pivots. (20 x 6, seeds 0, 2, 7, the same boxes and
+        # solves: 16.3 against 18.4 s in all; Dantzig 17.3 s, primal simplex 22.2 s.)
+        h.setOptionValue("simplex_dual_edge_weight_strategy", 1)
         h.addVars(n, np.zeros(n), np.ones(n))
         h.changeColsCost(n, self.cols, problem.flat_costs.astype(float))
         J = self.J = problem.n_components
         h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
+
+    def solve(self):
+        """Run HiGHS from the last basis; once more from scratch if it ends undecided.
+
+        Returns HiGHS's model status. (A warm start can end with status Unknown, e.g. after
+        a bound change that makes the LP infeasible; a cold start then decides it.)
+        """
+        ms = self.hs.HighsModelStatus
+        self.h.run()
+        status = self.h.getModelStatus()
+        if status not in (ms.kOptimal, ms.kInfeasible):
+            self.retries += 1
+            self.h.clearSolver()
+            self.h.run()
+            status = self.h.getModelStatus()
+        return status
 
     def restrict(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Fix to 0 the columns of grades outside ``lo ≤ g ≤ hi``; free the others."""
@@ -145,9 +167,8 @@ class _BoxLP(OneHotLP):
     def bound(self, lo: np.ndarray, hi: np.ndarray) -> float | None:
         """LP lower bound over the box; ``None`` when no point of the box meets the cuts."""
         self.restrict(lo, hi)
-        self.h.run()
+        status = self.solve()
         self.solves += 1
-        status = self.h.getModelStatus()
         ms = self.hs.HighsModelStatus
         if status == ms.kInfeasible:
             return None
