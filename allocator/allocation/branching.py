@@ -543,6 +543,8 @@ class _Expander:
             score = max(min(left, 1e300) - lp_value, 1e-12) * max(min(right, 1e300) - lp_value, 1e-12)
             if score > best_score:
                 best_score, choice = score, (left_hi, right_lo, left, right, left_start, right_start)
+            if close(left) and close(right):
+                break  # this split settles the box: no other can do better
         left_hi, right_lo, left, right, left_start, right_start = choice
         # The children start from the probes' optima: their first separation needs no solve.
         if not close(left):
