@@ -548,3 +548,26 @@ def test_an_enumeration_stopped_at_the_deadline_leaves_its_box_open() -> None:
     children, found = expander.expand((1.5, lo, hi, 2, False, None), np.inf, False, deadline=0.0)
     assert not found and len(children) == 1 and children[0][0] == 1.5
     assert np.array_equal(children[0][1], lo) and np.array_equal(children[0][2], hi)
+
+
+def test_separation_stops_once_the_bound_closes_the_box() -> None:
+    """A bound that reaches ``bar`` adds no rows; below it, the rounds separate as asked."""
+    import math
+
+    from allocator.allocation import branching
+
+    stopped = separated = 0
+    for seed in range(6):
+        problem = random_problem(9900 + seed, n_parameters=(8, 14), n_components=(4, 6), n_grades=(4, 6),
+                                 n_constraints=(1, 3), monotone_costs=True, infeasible_fraction=0.0)
+        lo, hi = problem.tightest(), np.array(problem.n_grades) - 1
+        shut = branching._CutLP(problem, problem.tightest(), tangent_rows=False)
+        rows, solves = shut.rows, shut.solves
+        value = shut.bound(lo, hi, 5, bar=-math.inf)[0]
+        assert shut.solves == solves + 1 and shut.rows == rows
+        stopped += 1
+        open_ = branching._CutLP(problem, problem.tightest(), tangent_rows=False)
+        deeper = open_.bound(lo, hi, 5, bar=math.inf)[0]
+        assert deeper >= value - 1e-9 * max(1.0, abs(value))
+        separated += open_.rows > rows
+    assert stopped == 6 and separated >= 3

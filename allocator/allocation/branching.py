@@ -230,7 +230,7 @@ class _CutLP(OneHotLP):
             return []
         if phi_0 <= 0:
             return tc.cuts(x, tolerance=_VIOLATION)
-        # φ(t) = min over groups of log P − log p at (1 − t) tight + t x is concave in t
+        # φ(t) = min over groups of log P − log p at (1 − t) inner + t x is concave in t
         # (the point's log-variances are linear in t), so it lies above its chord: the
         # chord's root passes. Groups that pass at x pass along the whole segment, so only
         # the failing ones are evaluated; two batched grids bracket the boundary.
@@ -262,11 +262,13 @@ class _CutLP(OneHotLP):
         self.idle = idle
 
     def bound(self, lo: np.ndarray, hi: np.ndarray, rounds: int, deadline: float = math.inf,
-              start: Solution | None = None) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
+              start: Solution | None = None, bar: float = math.inf
+              ) -> tuple[float, np.ndarray | None, np.ndarray | None] | None:
         """LP bound over the box, its optimum and reduced costs; ``None`` when no point of the box meets the rows.
 
         When HiGHS ends without an optimum the bound is ``-inf`` and there is no optimum.
-        Separation stops at ``deadline`` (a ``time.perf_counter()`` value). ``start`` is an
+        Separation stops at ``deadline`` (a ``time.perf_counter()`` value) and once the
+        bound reaches ``bar`` (the cost that closes the box). ``start`` is an
         optimum of this LP over the box (or over a box containing it, with rows since
         added or dropped), as :meth:`probe` returns it: its point lies in the box, so
         separation starts there instead of with a solve.
@@ -294,6 +296,11 @@ class _CutLP(OneHotLP):
                 reduced = np.asarray(sol.col_dual)[:self.n].copy()
                 self._purge()
             if round_ == rounds or time.perf_counter() >= deadline:
+                break
+            if value - _LP_TOLERANCE * max(1.0, abs(value)) >= bar:
+                # The box is closed: its rows would only serve other boxes. (Separating on
+                # regardless: 20 x 6, seeds 0, 2, 6, 7, 12 at 30 s, 27.4 against 26.0 s, and
+                # more boxes on each.)
                 break
             if inner is None:
                 # The segment starts at the box's tightest corner, which passes (the box
@@ -467,7 +474,7 @@ class _Expander:
             return children, found
         if start is not None and not _within(start[1], lo, hi, offsets):
             start = None  # the reduction moved the box off the probe's optimum
-        out = lp.bound(lo, hi, rounds, deadline, start)
+        out = lp.bound(lo, hi, rounds, deadline, start, _bar(best_cost))
         if out is None:
             return children, found
         lp_value, x, reduced = out
