@@ -292,8 +292,11 @@ def readme_block(record: dict[str, Any]) -> str:
             "relaxation skips grades, and branching has to undo that component by component. Converging every box's rows "
             f"({many} separation rounds per box instead of {few}) cuts the boxes of seeds "
             f"{' and '.join(map(str, seeds))} from {pair('boxes', few, ',d')} to {pair('boxes', many, ',d')}, "
-            f"but takes {pair('seconds', many, '.0f')} s against {pair('seconds', few, '.0f')} s: each box "
-            "costs its separation rounds more than the boxes they save."
+            + (f"but takes {pair('seconds', many, '.0f')} s against {pair('seconds', few, '.0f')} s: each box "
+               "costs its separation rounds more than the boxes they save."
+               if all(by[(s_, many)]["seconds"] > by[(s_, few)]["seconds"] for s_ in seeds) else
+               f"in {pair('seconds', many, '.0f')} s against {pair('seconds', few, '.0f')} s: the rounds "
+               "a box needs differ from box to box, and a fixed count is a compromise.")
         )
     if all(key in record for key in ("incumbent", "disjunction", "convexity")):
         inc, dj, cv = record["incumbent"], record["disjunction"], record["convexity"]
