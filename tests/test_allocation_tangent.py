@@ -451,9 +451,10 @@ def test_boundary_cuts_from_a_box_corner_cut_off_the_lp_point_and_keep_every_pas
             corner = tc.onehot(lo)
             phi = float((tc.log_values(corner) - tc.log_target).min())
             rows = lp._boundary_cuts(x, corner, phi)
-            failing = (tc.log_values(x) - tc.log_target).min() < -1e-6
+            # The same threshold as the separation's: rows come back exactly below it.
+            failing = (tc.log_values(x) - tc.log_target).min() < -branching._VIOLATION
+            assert bool(rows) == failing, f"seed {seed}: rows {len(rows)}, LP point failing {failing}"
             if failing:
-                assert rows, f"seed {seed}: a failing LP point gets no row"
                 # The segment's boundary point, by bisection: the rows touch the feasible set there.
                 t0, t1 = 0.0, 1.0
                 for _ in range(60):
@@ -467,6 +468,8 @@ def test_boundary_cuts_from_a_box_corner_cut_off_the_lp_point_and_keep_every_pas
                     cut_off += 1
                     assert a @ edge >= b - 0.05 * (a @ x - b), f"seed {seed}: a row far from the boundary"
     assert cut_off >= 20
+
+
 def test_enumerated_boxes_give_the_cheapest_passing_point_below_the_bar() -> None:
     """``_cheapest_passing`` against a plain loop over every point of random boxes."""
     from allocator.allocation import branching
