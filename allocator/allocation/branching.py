@@ -548,10 +548,12 @@ class _Expander:
             left_hi[j], right_lo[j] = split, split + 1
             (left, left_start), (right, right_start) = lp.probe(lo, left_hi), lp.probe(right_lo, hi)
             score = max(min(left, 1e300) - lp_value, 1e-12) * max(min(right, 1e300) - lp_value, 1e-12)
+            if close(left) and close(right):
+                # This split settles the box, whatever the others score: nothing is pushed.
+                choice = (left_hi, right_lo, left, right, left_start, right_start)
+                break
             if score > best_score:
                 best_score, choice = score, (left_hi, right_lo, left, right, left_start, right_start)
-            if close(left) and close(right):
-                break  # this split settles the box: no other can do better
         left_hi, right_lo, left, right, left_start, right_start = choice
         # The children start from the probes' optima: their first separation needs no solve.
         if not close(left):
