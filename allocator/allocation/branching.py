@@ -268,10 +268,11 @@ class _CutLP(OneHotLP):
 
         When HiGHS ends without an optimum the bound is ``-inf`` and there is no optimum.
         Separation stops at ``deadline`` (a ``time.perf_counter()`` value) and once the
-        bound reaches ``bar`` (the cost that closes the box). ``start`` is an
-        optimum of this LP over the box (or over a box containing it, with rows since
-        added or dropped), as :meth:`probe` returns it: its point lies in the box, so
-        separation starts there instead of with a solve.
+        bound reaches ``bar`` (the cost that closes the box). ``start`` is an LP
+        optimum over a box containing this one, as :meth:`probe` returns it, from this
+        LP or another process's (every row of either is valid, so its value and reduced
+        costs bound this box too); its point lies in the box, so separation starts there
+        instead of with a solve.
         """
         self.restrict(lo, hi)
         ms = self.hs.HighsModelStatus
