@@ -419,9 +419,9 @@ def test_a_box_started_from_its_probe_bounds_its_points_and_skips_one_solve() ->
             support = np.flatnonzero(start[1][problem.offsets[j]:problem.offsets[j + 1]] > 1e-9)
             if support.min() < hi[j]:
                 shrunk[j] = support.min() + 1
-                assert not branching._within(start[1], shrunk, hi, problem.offsets)
+                assert not lp.within(start[1], shrunk, hi)
                 outside += 1
-            assert branching._within(start[1], lo, hi, problem.offsets)
+            assert lp.within(start[1], lo, hi)
     assert checked >= 30 and outside >= 5
 
 

@@ -291,14 +291,11 @@ class _CutLP(OneHotLP):
                     return None
                 if status != ms.kOptimal:
                     return -math.inf, None, None
-                value = float(self.h.getInfo().objective_function_value)
-                sol = self.h.getSolution()
-                x = np.asarray(sol.col_value)[:self.n].copy()
-                reduced = np.asarray(sol.col_dual)[:self.n].copy()
+                value, x, reduced = self._optimum()
                 self._purge()
             if round_ == rounds or time.perf_counter() >= deadline:
                 break
-            if value - _LP_TOLERANCE * max(1.0, abs(value)) >= bar:
+            if _lowered(value) >= bar:
                 # The box is closed: its rows would only serve other boxes. (Separating on
                 # regardless: 20 x 6, seeds 0, 2, 6, 7, 12 at 30 s, 27.4 against 26.0 s, and
                 # more boxes on each.)
@@ -317,7 +314,7 @@ class _CutLP(OneHotLP):
                 break
             for a, b in found:
                 self._add(a, b, "tangent")
-        return value - _LP_TOLERANCE * max(1.0, abs(value)), x, reduced
+        return _lowered(value), x, reduced
 
     def probe(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, Solution | None]:
         """The LP bound over a box with the rows as they are (no separation), and its optimum.
@@ -334,11 +331,18 @@ class _CutLP(OneHotLP):
             return math.inf, None
         if status != ms.kOptimal:
             return -math.inf, None
-        value = float(self.h.getInfo().objective_function_value)
+        optimum = self._optimum()
+        return _lowered(optimum[0]), optimum
+
+    def _optimum(self) -> Solution:
+        """HiGHS's optimum as it stands: objective value, one-hot point, reduced costs."""
         sol = self.h.getSolution()
-        x = np.asarray(sol.col_value)[:self.n].copy()
-        reduced = np.asarray(sol.col_dual)[:self.n].copy()
-        return value - _LP_TOLERANCE * max(1.0, abs(value)), (value, x, reduced)
+        return (float(self.h.getInfo().objective_function_value), np.asarray(sol.col_value)[:self.n].copy(),
+                np.asarray(sol.col_dual)[:self.n].copy())
+
+    def within(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Whether the one-hot point ``x`` puts weight only on grades of the box ``lo … hi``."""
+        return not (x[~self.inside(lo, hi)] > 1e-9).any()
 
     @property
     def rows(self) -> int:
@@ -358,13 +362,6 @@ def _forcing_costs(x: np.ndarray, reduced: np.ndarray, offsets: np.ndarray) -> n
     return reduced + np.repeat(np.add.reduceat(held, offsets[:-1]), np.diff(offsets))
 
 
-def _within(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, offsets: np.ndarray) -> bool:
-    """Whether the one-hot point ``x`` puts weight only on grades of the box ``lo … hi``."""
-    grade = np.arange(len(x)) - np.repeat(offsets[:-1], np.diff(offsets))
-    inside = (grade >= np.repeat(lo, np.diff(offsets))) & (grade <= np.repeat(hi, np.diff(offsets)))
-    return not (x[~inside] > 1e-9).any()
-
-
 def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray:
     """Per component, the LP's mean absolute cost deviation from its mean cost.
 
@@ -374,6 +371,11 @@ def _spread(segs: list[np.ndarray], costs: tuple[np.ndarray, ...]) -> np.ndarray
     gap left at 8 s was 1.7 % against 3.8 % and 5.9 %.)
     """
     return np.array([float(s @ np.abs(c - s @ c)) for s, c in zip(segs, costs)])
+
+
+def _lowered(value: float) -> float:
+    """An LP objective less HiGHS's tolerance: the bound the search may rely on."""
+    return value - _LP_TOLERANCE * max(1.0, abs(value))
 
 
 def _bar(incumbent: float) -> float:
@@ -473,7 +475,7 @@ class _Expander:
         if passes(x_cheap[None, :])[0]:
             consider(x_cheap)  # the box's least cost
             return children, found
-        if start is not None and not _within(start[1], lo, hi, offsets):
+        if start is not None and not lp.within(start[1], lo, hi):
             start = None  # the reduction moved the box off the probe's optimum
         out = lp.bound(lo, hi, rounds, deadline, start, _bar(best_cost))
         if out is None:

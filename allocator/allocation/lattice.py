@@ -113,7 +113,7 @@ class OneHotLP:
         J = self.J = problem.n_components
         h.addRows(J, np.ones(J), np.ones(J), n, problem.offsets[:-1].astype(np.int32), self.cols, np.ones(n))
 
-    def solve(self):
+    def solve(self) -> "highspy.HighsModelStatus":
         """Run HiGHS from the last basis; once more from scratch if it ends undecided.
 
         Returns HiGHS's model status. (A warm start can end with status Unknown, e.g. after
@@ -129,11 +129,14 @@ class OneHotLP:
             status = self.h.getModelStatus()
         return status
 
+    def inside(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Per one-hot column, whether its grade lies in the box ``lo ≤ g ≤ hi``."""
+        g, c = self.flat_grade, self.flat_comp
+        return (g >= lo[c]) & (g <= hi[c])
+
     def restrict(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Fix to 0 the columns of grades outside ``lo ≤ g ≤ hi``; free the others."""
-        g, c = self.flat_grade, self.flat_comp
-        upper = ((g >= lo[c]) & (g <= hi[c])).astype(float)
-        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), upper)
+        self.h.changeColsBounds(self.n, self.cols, np.zeros(self.n), self.inside(lo, hi).astype(float))
 
 
 class _BoxLP(OneHotLP):
