@@ -1,6 +1,6 @@
 """What limits the exact allocation: how far each relaxation sits below the optimum, and why.
 
-Five measurements on the scaling benchmark's instances (``bench_allocation_scale.py``):
+Measurements on the scaling benchmark's instances (``bench_allocation_scale.py``):
 
 * ``root``: on the 10-component × 6-constraint seeds, where every instance is proven, the
   root LP bound with hull rows only, and with hull and converged tangent rows, as a gap
@@ -26,11 +26,18 @@ Five measurements on the scaling benchmark's instances (``bench_allocation_scale
   the worst ``P − p`` there per target. Where it is negative the set ``{Σ : P ≥ p}`` is not
   convex, so rows linear in the variances cannot be tangent planes of it: the hull rows
   must hold for the rank-one extremes as well.
+* ``targets``: every 40 × 24 seed at the benchmark's limit (10 s): its target, gap and
+  converged root, how many components the root mixes, and random neighbourhoods of the
+  incumbent (every grade combination of 4 components) searched for a cheaper passing
+  assignment: where none is found, the gap is the bound's.
+* ``outer``: outer approximation on the 40 × 24 instance of seed 0: the MILP over the
+  root's rows, solved again after each optimum's own tangent rows are added; each MILP
+  bound is valid, set against the branch and bound's (``long_run``).
 
 Usage::
 
     python experiments/allocation_limits.py [--long-limit 60] [--out experiments/results/allocation_limits.json]
-    python experiments/allocation_limits.py --only incumbent,disjunction,convexity   # update those in the record
+    python experiments/allocation_limits.py --only targets,outer   # update those in the record
 """
 
 from __future__ import annotations
@@ -205,6 +212,84 @@ def measure_disjunction(seed: int = 7, rounds: int = _CONVERGED) -> dict[str, An
             "closed": (per_component[name] - root) / (best.cost - root)}
 
 
+def measure_targets(seeds: int = 10, limit: float = 10.0, neighbourhoods: int = 1000, size: int = 4) -> dict[str, Any]:
+    """Per 40 x 24 seed: the target, the benchmark's result at ``limit``, the converged root
+    and how it mixes grades, and a large-neighbourhood check of the incumbent."""
+    rows = []
+    for seed in range(seeds):
+        problem = scaling_instance(seed, 40, 24)
+        res = solve(problem, time_limit=limit)
+        incumbent = problem.indices_of(res.grades)
+        lp = branching._CutLP(problem, incumbent)
+        root, x, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
+        spans = []
+        for j in range(problem.n_components):
+            used = np.flatnonzero(x[problem.offsets[j]:problem.offsets[j + 1]] > 1e-6)
+            if len(used) > 1:
+                spans.append((int(used[-1] - used[0]), int(used[0])))
+        # Every grade combination of `size` random components, the others at the incumbent's
+        # grades: the cheapest passing one, if any is cheaper than the incumbent.
+        rng = np.random.default_rng(seed)
+        n_grades = np.array(problem.n_grades)
+        best, best_cost, checked = incumbent.copy(), float(res.cost), 0
+        for _ in range(neighbourhoods):
+            chosen = rng.choice(problem.n_components, size, replace=False)
+            grid = np.indices(tuple(n_grades[chosen])).reshape(size, -1).T
+            points = np.repeat(best[None, :], len(grid), axis=0)
+            points[:, chosen] = grid
+            cost = problem.cost(points)
+            cheaper = np.flatnonzero(cost < best_cost - 1e-9)
+            checked += len(cheaper)
+            if len(cheaper):
+                points = points[cheaper[np.argsort(cost[cheaper], kind="stable")]]
+                ok = problem.meets_target(points)
+                if ok.any():
+                    best = points[int(np.argmax(ok))].copy()
+                    best_cost = float(problem.cost(best))
+        rows.append({"seed": seed, "target": problem.target, "cost": res.cost, "lower_bound": res.lower_bound,
+                     "gap": res.gap, "optimal": res.optimal, "boxes": res.nodes, "root_bound": root,
+                     "root_gap": (res.cost - root) / res.cost, "fractional": len(spans),
+                     "skipping": sum(1 for s_, _ in spans if s_ >= 2),
+                     "skipping_from_tightest": sum(1 for s_, first in spans if s_ >= 2 and first == 0),
+                     "neighbourhood_cost": best_cost,
+                     "neighbourhood_points": checked})
+    return {"instances": "40 components x 24 constraints", "time_limit_s": limit,
+            "neighbourhoods": neighbourhoods, "neighbourhood_size": size, "rows": rows}
+
+
+def measure_outer(seed: int = 0, limit: float = 45.0) -> dict[str, Any]:
+    """Outer approximation on the 40 x 24 instance: the MILP over the converged root's rows,
+    solved again after each optimum's own tangent rows (at its boundary point towards the
+    tightest grades) are added, until ``limit``; every MILP bound is a valid lower bound."""
+    import highspy
+
+    problem = scaling_instance(seed, 40, 24)
+    incumbent = _repair(problem, problem.cheapest())
+    lp = branching._CutLP(problem, incumbent)
+    start = time.perf_counter()
+    root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
+    h, tc = lp.h, lp.tangent
+    h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
+    tight = tc.onehot(problem.tightest())
+    phi_tight = float((tc.log_values(tight) - tc.log_target).min())
+    bounds, passed = [], False
+    while time.perf_counter() - start < limit:
+        h.setOptionValue("time_limit", max(0.1, limit - (time.perf_counter() - start)))
+        h.run()
+        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            break
+        x = np.round(np.asarray(h.getSolution().col_value)[:lp.n])
+        bounds.append(float(h.getInfo().objective_function_value))
+        if tc.meets(x[None, :])[0]:
+            passed = True
+            break
+        for a, b in lp._boundary_cuts(x, tight, phi_tight) + tc.cuts(x, tolerance=1e-7):
+            lp._add(a, b, "tangent")
+    return {"instance": f"40 components x 24 constraints, seed {seed}", "time_limit_s": limit,
+            "seconds": time.perf_counter() - start, "root_bound": root, "milp_bounds": bounds,
+            "milps": len(bounds), "passed": passed}
+
+
 def measure_convexity(targets: tuple[float, ...] = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99), pairs: int = 200,
                       seed: int = 0) -> dict[str, Any]:
     from scipy.optimize import brentq
@@ -238,6 +323,11 @@ def measure_convexity(targets: tuple[float, ...] = (0.3, 0.5, 0.7, 0.8, 0.9, 0.9
     return {"pairs_per_kind": pairs, "kinds": ["rank one", "anisotropic", "full"], "seed": seed, "rows": rows}
 
 
+def _count(n: int) -> str:
+    """A whole number with thin groups that a line break cannot split."""
+    return f"{n:,d}".replace(",", "\u00a0")
+
+
 def readme_block(record: dict[str, Any]) -> str:
     """The README's paragraph on what limits the exact allocation, every number from ``record``."""
     r, c, long = record["root"], record["curvature"], record["long_run"]
@@ -247,7 +337,7 @@ def readme_block(record: dict[str, Any]) -> str:
     root_gap = (best - c["root_bound"]) / best
     closed = (c["milp_bound"] - c["root_bound"]) / best
     end_gap = long["gap"]
-    boxes = f"{long['boxes']:,d}".replace(",", "\u00a0")
+    boxes = _count(long["boxes"])
     # Instances whose root moves by more than a tenth of a point with the tangent rows.
     improved = sum(1 for row in r["rows"] if row["hull_gap"] - row["tangent_hull_gap"] > 1e-3)  # no line break inside the number
     text = (
@@ -301,17 +391,14 @@ def readme_block(record: dict[str, Any]) -> str:
     if all(key in record for key in ("incumbent", "disjunction", "convexity")):
         inc, dj, cv = record["incumbent"], record["disjunction"], record["convexity"]
 
-        def count(n: int) -> str:
-            return f"{n:,d}".replace(",", "\u00a0")  # no line break inside the number
-
         hard = max(inc["rows"], key=lambda row: row["boxes"])
-        others = ", ".join(f"{row['seed']}: {count(row['boxes_from_optimum'])} against {count(row['boxes'])}"
+        others = ", ".join(f"{row['seed']}: {_count(row['boxes_from_optimum'])} against {_count(row['boxes'])}"
                            for row in inc["rows"] if row is not hard)
         failing = [row for row in cv["rows"] if row["worst_excess"] < 0]
         holding = [row["target"] for row in cv["rows"] if row["worst_excess"] >= 0]
         text += (
             f" Nor is it the incumbent: started from the proven optimum, the hardest 20 × 6 seed ({hard['seed']}) "
-            f"still takes {count(hard['boxes_from_optimum'])} boxes against {count(hard['boxes'])} from its own "
+            f"still takes {_count(hard['boxes_from_optimum'])} boxes against {_count(hard['boxes'])} from its own "
             f"start (seeds {others}). One component's disjunction does little: fixing each grade of "
             f"{dj['best_component']} in turn (each box converged) lifts seed {dj['seed']}'s root from "
             f"{dj['root_bound']:.2f} to {dj['disjunctive_bound']:.2f}, {dj['closed']:.0%} of the way to the "
@@ -323,7 +410,7 @@ def readme_block(record: dict[str, Any]) -> str:
         if failing:
             worst = max(failing, key=lambda row: row["target"])
             text += (
-                f", and it is not: between random boundary pairs ({count(len(cv['kinds']) * cv['pairs_per_kind'])} "
+                f", and it is not: between random boundary pairs ({_count(len(cv['kinds']) * cv['pairs_per_kind'])} "
                 f"per target) P falls {-worst['worst_excess']:.3f} below p = {worst['target']:g}"
                 + (f" (none below from p = {min(t for t in holding if t > worst['target']):g} up)"
                    if any(t > worst["target"] for t in holding) else "")
@@ -332,10 +419,87 @@ def readme_block(record: dict[str, Any]) -> str:
             )
         else:
             text += "."
+    if "targets" in record:
+        text += _targets_text(record["targets"])
+    if "outer" in record:
+        text += _outer_text(record["outer"], long, record.get("targets"))
     return "\n".join(textwrap.wrap(text, width=90)) + "\n"
 
 
-_MEASUREMENTS = {"incumbent": measure_incumbent, "disjunction": measure_disjunction, "convexity": measure_convexity}
+def _span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.1%}" if f"{lo:.1%}" == f"{hi:.1%}" else f"{lo:.1%}–{hi:.1%}"
+
+
+def _count_span(values: list[int]) -> str:
+    return f"{min(values)}" if min(values) == max(values) else f"{min(values)}–{max(values)}"
+
+
+def _targets_text(tg: dict[str, Any]) -> str:
+    """The README's sentences on the 40 x 24 seeds by target (``measure_targets``)."""
+    rows = tg["rows"]
+    low = [row for row in rows if row["target"] < 0.6]
+    high = [row for row in rows if row["target"] >= 0.9]
+    text = f" On 40 × 24 the gap follows the target. At {tg['time_limit_s']:g} s"
+    if low and high:
+        text += (
+            f", the {len(low)} seeds with p below 0.6 are {_span([r['gap'] for r in low])} from a proof, with their "
+            f"converged roots {_span([r['root_gap'] for r in low])} below the incumbent; the {len(high)} with p of "
+            f"0.9 and above {_span([r['gap'] for r in high])}, roots {_span([r['root_gap'] for r in high])}."
+        )
+    else:
+        text += f" the gaps are {_span([r['gap'] for r in rows])}, the roots {_span([r['root_gap'] for r in rows])} below."
+    lowest = min(rows, key=lambda row: row["target"])
+    if low and high:
+        text += (
+            f" The roots of the low targets mix more grades: {_count_span([r['skipping'] for r in low])} of their "
+            f"components mix grades two or more apart, against {_count_span([r['skipping'] for r in high])} at p ≥ 0.9."
+        )
+    text += (
+        f" At p = {lowest['target']:.2f} (seed {lowest['seed']}) {lowest['fractional']} components are fractional, "
+        f"{lowest['skipping']} skip grades, and {lowest['skipping_from_tightest']} of those mix their tightest "
+        "grade with a looser one two or more grades away."
+    )
+    better = [row for row in rows if row["neighbourhood_cost"] < row["cost"]]
+
+    text += (
+        f" The incumbents are not what is missing: {_count(tg['neighbourhoods'])} random neighbourhoods of "
+        f"{tg['neighbourhood_size']} components per seed (every combination of their grades, "
+        f"{_count(sum(row['neighbourhood_points'] for row in rows))} cheaper assignments checked in all) "
+    )
+    if not better:
+        text += "find no cheaper passing assignment."
+    else:
+        most = max((row["cost"] - row["neighbourhood_cost"]) / row["cost"] for row in better)
+        text += (f"find a cheaper passing one on {len(better)} of {len(rows)} seeds, by at most {most:.2%}, "
+                 f"where those seeds' gaps are {_span([r['gap'] for r in better])}.")
+    return text
+
+
+def _outer_text(oa: dict[str, Any], long: dict[str, Any], targets: dict[str, Any] | None) -> str:
+    """The README's sentence on outer approximation (``measure_outer``) against the branch and
+    bound on the same instance: at the benchmark's limit (``measure_targets``) where recorded,
+    else after ``long_run``'s."""
+    if not oa["milp_bounds"]:
+        return ""
+    cost = long["cost"]
+    gap = (cost - oa["milp_bounds"][-1]) / cost
+    tree_gap, tree_s = long["gap"], long["seconds"]
+    same = [row for row in (targets or {}).get("rows", []) if f"seed {row['seed']}" == oa["instance"].split(", ")[-1]]
+    if same:
+        # Against the same best assignment, so that the two gaps compare bounds only.
+        tree_gap, tree_s = (cost - same[0]["lower_bound"]) / cost, targets["time_limit_s"]
+    verdict = "falls short of the tree" if gap > tree_gap else "does better than the tree"
+    return (
+        f" Outer approximation, the MILP over the root's rows solved again with each optimum's own tangent rows, "
+        f"{verdict}: on {oa['instance'].split(', ')[-1]} it makes {oa['milps']} MILP solves in {oa['seconds']:.0f} s "
+        f"and ends {gap:.1%} below the best assignment found, the branch and bound {tree_gap:.1%} below after "
+        f"{tree_s:.0f} s: each MILP starts its own tree again, and the rows at one optimum move its bound little."
+    )
+
+
+_MEASUREMENTS = {"incumbent": measure_incumbent, "disjunction": measure_disjunction, "convexity": measure_convexity,
+                 "targets": measure_targets, "outer": measure_outer}
 """The measurements ``--only`` can run again (the others need the whole run)."""
 
 
@@ -373,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     print("mixing", {k: v for k, v in record["mixing"].items() if k != "mixes"}, flush=True)
     record["rounds"] = measure_rounds()
     print("rounds", record["rounds"], flush=True)
-    for name in ("incumbent", "disjunction", "convexity"):
+    for name in ("incumbent", "disjunction", "convexity", "targets", "outer"):
         record[name] = _MEASUREMENTS[name]()
         print(name, record[name], flush=True)
     record["load_after"] = [round(x, 2) for x in os.getloadavg()]

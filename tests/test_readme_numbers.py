@@ -16,15 +16,16 @@ from allocator.synthesis import montecarlo
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("readme_numbers", ROOT / "experiments" / "readme_numbers.py")
+def _experiment(name: str = "readme_numbers"):
+    """A script of ``experiments/``, loaded as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
 def test_readme_blocks_are_rendered_from_the_records() -> None:
-    script = _script()
+    script = _experiment()
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     assert script.render(text) == text, "run: python experiments/readme_numbers.py write"
 
@@ -98,6 +99,29 @@ def test_the_recorded_ties_are_every_least_cost_assignment(record) -> None:
     """The README lists the tied optima; brute force over the grade ranges finds the same ones."""
     ties = record["optimum"]["ties"]
     assert record["optimum"]["grades"] in ties
-    assert _script().least_cost_ties(record) == ties
+    assert _experiment().least_cost_ties(record) == ties
     costs = {round(design.scheme_cost(allocator.load_model("shoe_last"), t), 9) for t in ties}
     assert len(costs) == 1 and costs.pop() == pytest.approx(record["optimum"]["cost"], rel=1e-12)
+
+
+def test_the_limits_sentences_on_targets_and_outer_approximation_follow_their_numbers() -> None:
+    import copy
+    import json
+
+    limits = _experiment("allocation_limits")
+    record = json.loads((ROOT / "experiments" / "results" / "allocation_limits.json").read_text(encoding="utf-8"))
+    text = " ".join(limits.readme_block(record).split())
+    low = [r["gap"] for r in record["targets"]["rows"] if r["target"] < 0.6]
+    assert f"p below 0.6 are {min(low):.1%}–{max(low):.1%} from a proof" in text
+    # The verdict on outer approximation is the comparison of the two bounds, not a fixed phrase.
+    tree = next(r for r in record["targets"]["rows"] if r["seed"] == 0)["lower_bound"]
+    recorded = "falls short of the tree" if record["outer"]["milp_bounds"][-1] < tree else "does better than the tree"
+    assert recorded in text
+    better = copy.deepcopy(record)
+    better["outer"]["milp_bounds"].append(tree + 1.0)
+    assert "does better than the tree" in " ".join(limits.readme_block(better).split())
+    # No neighbourhood improved on any incumbent: the text says so rather than quoting a 0 %.
+    none = copy.deepcopy(record)
+    for row in none["targets"]["rows"]:
+        row["neighbourhood_cost"] = row["cost"]
+    assert "find no cheaper passing assignment." in " ".join(limits.readme_block(none).split())
