@@ -204,6 +204,11 @@ def _two_group_cdf(a: float, p: int, b: float, q: int, x: float) -> float:
     f = lambda t: 2.0 * t * stats.chi2.pdf(t * t, p) * stats.chi2.cdf((x - a * t * t) / b, q) if t > 0 else (  # noqa: E731
         2.0 / math.sqrt(2.0 * math.pi) * stats.chi2.cdf(x / b, q) if p == 1 else 0.0)
     cuts = [top * u for u in (0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 0.999)]
+    # Where b χ²_q is nearly its mean b q (small b), the χ²_q CDF steps from 1 to 0 at
+    # a t² = x − b q in a band too thin for the rule to find: split there.
+    if 0.0 < x - b * q < x:
+        cuts.append(math.sqrt((x - b * q) / a))
+    cuts = sorted(c for c in set(cuts) if 0.0 < c < top)
     return integrate.quad(f, 0.0, top, points=cuts, limit=500, epsabs=1e-15, epsrel=1e-13)[0]
 
 
@@ -212,12 +217,16 @@ def test_one_weight_beside_many_small_ones_matches_a_quadrature_oracle(small, co
     # Many moderate weights add up to a shift of Q that a contour sized for one weight does
     # not resolve: sized by the effective number of weights, (Σw)²/Σw², the contour gave
     # P = 1 where it is 8.9e-4 (one unit weight beside 149 of 1e-3 at x = 0.1149). The
-    # bound is the documented one for such mixtures (up to 4e-7 measured).
+    # With the node count that equal weights need (124 for 298 weights) the rounding of the
+    # terms, which grow like e^(0.17 N), had left these up to 4e-7 off.
     w = np.r_[1.0, np.full(count, small)]
     mean, sd = w.sum(), np.sqrt(2.0 * (w * w).sum())
     for x in sorted({mean * 0.1, mean * 0.3, 0.1149, mean, mean + 2 * sd, mean + 5 * sd}):
         want = _two_group_cdf(1.0, 1, small, count, x)
-        assert abs(quadratic_form_cdf(w, x) - want) < 5e-7, (x, want)
+        assert abs(quadratic_form_cdf(w, x) - want) < 5e-11, (x, want)
+        # The small weights are nearly a constant: Q is about Z² shifted by their sum.
+        if small <= 1e-6:
+            assert abs(quadratic_form_cdf(w, x) - stats.chi2.cdf(x - count * small, 1)) < 1e-12, x
 
 
 def test_a_large_rank_three_covariance_is_its_three_eigenvalues():
@@ -481,3 +490,34 @@ def test_wilson_interval_coverage():
 def test_wilson_bad_input_raises(args):
     with pytest.raises(AllocatorError):
         wilson_interval(*args)
+
+
+@pytest.mark.parametrize("count", [20, 297])
+def test_three_dominant_weights_beside_many_tiny_ones_are_a_shifted_chi_square(count):
+    # Each form settles at the fewest nodes whose sum the next count confirms; the gradient
+    # takes the same nodes, so that value and gradient agree, and the gradient is the
+    # derivative of the value (central differences in each eigenvalue).
+    from allocator.prob import ball_probability_gradient
+
+    small = 1e-9
+    w = np.r_[1.0, 0.7, 0.4, np.full(count, small)]
+    x = np.array([0.5, 2.0, 4.0, 9.0])
+    got = quadratic_form_cdf(np.tile(w, (len(x), 1)), x)
+    for xi, gi in zip(x, got):
+        assert gi == quadratic_form_cdf(w, xi)  # the same bits alone and in the batch
+        # Σ small Z² is small · count to within small · sqrt(2 count): a shift of x, and
+        # three weights take the fixed 28 nodes (an independent route).
+        assert abs(gi - quadratic_form_cdf(w[:3], xi - count * small)) < 1e-12, xi
+    cov = np.diag(w)
+    for r in (0.7, 1.5, 3.0):
+        value, grad = ball_probability_gradient(cov[None], r)
+        assert abs(value[0] - ball_probability(cov, r)) < 1e-12
+        for i in (0, 2, 3):
+            # Central differences at the large weights; forward ones at a tiny weight, with a
+            # step well above it (a step of its size would mostly difference rounding).
+            h = 1e-6 * w[i] if w[i] > 1e-3 else 1e-6
+            up, down = cov.copy(), cov.copy()
+            up[i, i] += h
+            down[i, i] -= h if w[i] > 1e-3 else 0.0
+            fd = (ball_probability(up, r) - ball_probability(down, r)) / (2 * h if w[i] > 1e-3 else h)
+            assert abs(grad[0, i, i] - fd) < 1e-6 * max(1.0, abs(fd)), (r, i)

@@ -39,12 +39,18 @@ Error budget
   to k = 300 positive weights (9e-12 at 300, on 120 quantiles from 1e-9 to 1 − 1e-9;
   zeros are factors of exactly 1 and do not count). Beyond that the rounding below
   grows (5e-11 at k = 400, 1e-6 at 550) and the functions refuse the input rather
-  than answer wrongly. Unequal weights beyond 10 fare worse where a few dominate many
-  small ones: one or three unit weights beside 20–297 weights of 1e-1 to 1e-12 came out
-  up to 4e-7 off (against mpmath's Talbot inversion at 50 digits and a quadrature
-  oracle), mostly in the upper tail; counting only the dominant weights is no cure, for
-  many moderate ones shift Q more than a contour sized for the few resolves (P = 1 for
-  8.9e-4). The searches' 3 × 3 covariances have N = 28 and errors near 1e-15.
+  than answer wrongly. Where a few weights dominate many small ones, that N is too
+  many: the terms grow like ``e^(0.17 N)`` and their rounding (below) reached 4e-7 for
+  one unit weight beside 297 of 1e-12 at N = 124, where N = 28 is already exact to
+  1e-13. Counting only the dominant weights is no cure either, for many moderate ones
+  shift Q more than a contour sized for the few resolves (P = 1 for 8.9e-4). So beyond
+  10 weights each form takes the fewest node counts, in the ladder 28, 40, 56, …, up
+  to its ``6 √k`` one, whose sum agrees with the previous count's to within 100 times
+  its rounding scale (see :func:`_settled_nodes`): one or three unit weights beside
+  20–297 weights of 1e-1 to 1e-12 then agree with a quadrature oracle to within 2e-9
+  (that oracle's own error: against the χ² CDF shifted by the small weights' mean the
+  differences are near 1e-13), equal weights with the χ²_k CDF as before. The searches'
+  3 × 3 covariances have N = 28 and errors near 1e-15.
 * rounding: at most about ``ε_mach Σ_k |c_k| / sin(arg z_k)^(k/2)``, because
   ``|1 + u z| ≥ sin(arg z)`` for ``u ≥ 0``; that is 5e-14 for k = 3.
 
@@ -109,13 +115,59 @@ def _node_count(u: np.ndarray) -> np.ndarray:
     return np.where(counts <= 10, 28, n + n % 2)
 
 
-def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object]) -> object:
-    """``evaluate(rows, N)`` over the rows of u grouped by their node count, so that a row
-    gives the same bits alone or in any batch; results are arrays (or tuples of arrays)
-    whose first axis is the row."""
+# Node counts tried, from the fewest up, for rows of more than 10 positive weights (see
+# _settled_nodes); every row ends at its _node_count at the latest.
+_LADDER = (28, 40, 56, 80, 112, 160, 224)
+# Two node counts agree when their sums differ by at most this many times the rounding
+# scale ε Σ |terms| of the larger (measured rounding: a few ε Σ |terms|).
+_AGREE = 100.0
+
+
+def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of u (m, k > 10): the contour sum and the node count it was taken with.
+
+    The node count that keeps equal weights accurate (:func:`_node_count`, up to ~124 for
+    k = 300) is far too many where a few weights dominate many small ones: the terms grow
+    like ``e^(0.17 N)`` and their rounding (4e-7 at N = 124 for one unit weight beside 297
+    of 1e-12) swamps a quadrature error that fewer nodes already make negligible. So the
+    node counts of _LADDER are tried in turn, and a row stops at the first count whose sum
+    agrees with the previous one to within _AGREE times its rounding scale: the quadrature
+    error, which falls like ``3.89^(−N)``, is then below that level too. A row that never
+    settles keeps its :func:`_node_count`. Each row is decided on its own values, so it
+    gives the same bits alone or in any batch.
+    """
+    m = u.shape[0]
+    top = _node_count(u)
+    value, nodes = np.empty(m), top.copy()
+    settled = np.zeros(m, dtype=bool)
+    previous = np.full(m, np.nan)
+    pending = np.arange(m)
+    for level in _LADDER:
+        pending = pending[top[pending] > level]  # a row tries only counts below its own
+        if not len(pending):
+            break
+        current, scale = _contour_terms_at(u[pending], level)
+        done = np.abs(current - previous[pending]) <= _AGREE * np.finfo(float).eps * scale  # NaN: False
+        value[pending[done]], nodes[pending[done]] = current[done], level
+        settled[pending[done]] = True
+        previous[pending] = current
+        pending = pending[~done]
+    # The rest at their own node count, grouped so that each group is one evaluation.
+    rest = np.flatnonzero(~settled)
+    for level in np.unique(top[rest]):
+        rows = rest[top[rest] == level]
+        value[rows] = _contour_terms_at(u[rows], int(level))[0]
+    return value, nodes
+
+
+def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object],
+                   nodes: np.ndarray | None = None) -> object:
+    """``evaluate(rows, N)`` over the rows of u grouped by their node count (``nodes``, by
+    default :func:`_node_count`), so that a row gives the same bits alone or in any batch;
+    results are arrays (or tuples of arrays) whose first axis is the row."""
     if u.shape[1] <= 10 or u.shape[0] == 0:
         return evaluate(u, 28)
-    n = _node_count(u)
+    n = _node_count(u) if nodes is None else nodes
     levels = np.unique(n)
     if len(levels) == 1:
         return evaluate(u, int(levels[0]))
@@ -179,15 +231,29 @@ def _beyond_range(w_max: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _contour_sum(u: np.ndarray) -> np.ndarray:
     """Unclipped contour sum for rows of u = 2 w / x, shape (m, k), finite, ≥ 0, ≤ _U_MAX."""
-    return _by_node_count(u, _contour_sum_at)  # type: ignore[return-value]
+    if u.shape[1] <= 10 or u.shape[0] == 0:
+        return _contour_sum_at(u, 28)
+    return _settled_nodes(u)[0]
 
 
 def _contour_sum_at(u: np.ndarray, nodes: int) -> np.ndarray:
     """:func:`_contour_sum` with ``nodes`` contour points."""
+    return _terms_at(u, nodes).sum(axis=1)
+
+
+def _contour_terms_at(u: np.ndarray, nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """The contour sum with ``nodes`` points and the sum of its terms' magnitudes (the scale
+    of its rounding error), per row."""
+    terms = _terms_at(u, nodes)
+    return terms.sum(axis=1), np.abs(terms).sum(axis=1)
+
+
+def _terms_at(u: np.ndarray, nodes: int) -> np.ndarray:
+    """The terms ``(m, nodes / 2)`` of the contour sum with ``nodes`` points."""
     zr, zi, cr, ci = _talbot_nodes(nodes)
     rows = max(1, _BLOCK_ENTRIES // (u.shape[1] * zr.shape[0]))
     if u.shape[0] > rows:
-        return np.concatenate([_contour_sum_at(u[i : i + rows], nodes) for i in range(0, u.shape[0], rows)])
+        return np.concatenate([_terms_at(u[i : i + rows], nodes) for i in range(0, u.shape[0], rows)])
     # Real arithmetic on 1 + u z = a + i b. The product of the principal roots
     # Π (1 + u_i z)^(−1/2) is Π |1 + u_i z|^(−1/2) · exp(−(i/2) Σ arg(1 + u_i z)); summing
     # the arguments (each in [0, π) for Im z > 0), not taking one root of the product,
@@ -201,7 +267,7 @@ def _contour_sum_at(u: np.ndarray, nodes: int) -> np.ndarray:
     half_arg = 0.5 * np.arctan2(b, a).sum(axis=1)
     # Elementwise products and row sums, not a matrix product, so that a row gives the
     # same bits whether it is evaluated alone or inside a batch.
-    return (modulus * (cr * np.cos(half_arg) + ci * np.sin(half_arg))).sum(axis=1)
+    return modulus * (cr * np.cos(half_arg) + ci * np.sin(half_arg))
 
 
 def _cdf_one(w: np.ndarray, x: float) -> float:
@@ -246,9 +312,9 @@ def quadratic_form_cdf(weights: object, x: object) -> float | np.ndarray:
 
     The ``Z_i`` are independent standard normals. Absolute error below 1e-12 for
     any weights up to 10 positive ones and below 1e-12 up to 20 equal ones (ratios of
-    10⁶ and exact zeros included), below 1e-11 for up to 300 equal weights, and up to
-    about 4e-7 for beyond 10 unequal ones where a few dominate many small ones; see the
-    module notes for the method and its error budget.
+    10⁶ and exact zeros included), below 1e-11 for up to 300 equal weights, and within
+    2e-9 of a quadrature oracle (the oracle's own error) where a few weights dominate
+    up to 300 small ones; see the module notes for the method and its error budget.
 
     Parameters
     ----------
@@ -304,7 +370,10 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     derivative is the Bromwich integral of another transform analytic off the negative real
     axis, so the same contour and nodes give it with the same kind of error.
     """
-    return _by_node_count(u, _contour_sum_gradient_at)  # type: ignore[return-value]
+    # At the node counts the values settle at (_settled_nodes), so that value and gradient
+    # come from the same rule.
+    nodes = _settled_nodes(u)[1] if u.shape[1] > 10 and u.shape[0] else None
+    return _by_node_count(u, _contour_sum_gradient_at, nodes)  # type: ignore[return-value]
 
 
 def _contour_sum_gradient_at(u: np.ndarray, nodes: int) -> tuple[np.ndarray, np.ndarray]:
