@@ -521,3 +521,22 @@ def test_three_dominant_weights_beside_many_tiny_ones_are_a_shifted_chi_square(c
             down[i, i] -= h if w[i] > 1e-3 else 0.0
             fd = (ball_probability(up, r) - ball_probability(down, r)) / (2 * h if w[i] > 1e-3 else h)
             assert abs(grad[0, i, i] - fd) < 1e-6 * max(1.0, abs(fd)), (r, i)
+
+
+@pytest.mark.parametrize(("k", "x"), [(200, 169.9720015208877), (300, 265.982270542979),
+                                      (300, 293.6104462804699), (150, 133.08722123233457)])
+def test_many_equal_weights_keep_their_node_count_where_fewer_nodes_agree_by_chance(k, x):
+    # At these x the sums of 40 and 56 nodes, both off by O(1), cross: a ladder that
+    # settled on two agreeing counts had given P = 1 for 0.061 (k = 200), and through
+    # ball_probability_gradient the unclipped 89.6 with a gradient of trace +9 594.
+    from allocator.prob import ball_probability_gradient
+
+    want = stats.chi2.cdf(x, k)
+    assert abs(quadratic_form_cdf(np.ones(k), x) - want) < 1e-11
+    r = math.sqrt(x)
+    assert abs(ball_probability(np.eye(k), r) - want) < 1e-11
+    value, grad = ball_probability_gradient(np.eye(k)[None], r)
+    assert abs(value[0] - want) < 1e-11
+    # ∂P/∂λ_i at equal weights: by symmetry each is the derivative in the common scale s of
+    # P(s χ²_k ≤ x) at s = 1, divided by k: −x f_k(x) / k.
+    assert np.allclose(np.diag(grad[0]), -x * stats.chi2.pdf(x, k) / k, rtol=1e-7, atol=1e-12)

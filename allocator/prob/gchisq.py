@@ -44,13 +44,14 @@ Error budget
   one unit weight beside 297 of 1e-12 at N = 124, where N = 28 is already exact to
   1e-13. Counting only the dominant weights is no cure either, for many moderate ones
   shift Q more than a contour sized for the few resolves (P = 1 for 8.9e-4). So beyond
-  10 weights each form takes the fewest node counts, in the ladder 28, 40, 56, …, up
-  to its ``6 √k`` one, whose sum agrees with the previous count's to within 100 times
-  its rounding scale (see :func:`_settled_nodes`): one or three unit weights beside
-  20–297 weights of 1e-1 to 1e-12 then agree with a quadrature oracle to within 2e-9
-  (that oracle's own error: against the χ² CDF shifted by the small weights' mean the
-  differences are near 1e-13), equal weights with the χ²_k CDF as before. The searches'
-  3 × 3 covariances have N = 28 and errors near 1e-15.
+  10 weights each form climbs the ladder 28, 40, 56, … from the count its effective
+  number of weights ``(Σw)²/Σw²`` needs (all of them for equal weights) up to its
+  ``6 √k`` one, and takes the middle of the first three counts in a row whose sums
+  agree to within their rounding (see :func:`_settled_nodes`): one or three unit
+  weights beside 20–297 weights of 1e-1 to 1e-12 then agree with a quadrature oracle
+  to within 2e-9 (that oracle's own error: against the χ² CDF shifted by the small
+  weights' mean the differences are near 1e-13), equal weights with the χ²_k CDF as
+  before. The searches' 3 × 3 covariances have N = 28 and errors near 1e-15.
 * rounding: at most about ``ε_mach Σ_k |c_k| / sin(arg z_k)^(k/2)``, because
   ``|1 + u z| ≥ sin(arg z)`` for ``u ≥ 0``; that is 5e-14 for k = 3.
 
@@ -119,8 +120,24 @@ def _node_count(u: np.ndarray) -> np.ndarray:
 # _settled_nodes); every row ends at its _node_count at the latest.
 _LADDER = (28, 40, 56, 80, 112, 160, 224)
 # Two node counts agree when their sums differ by at most this many times the rounding
-# scale ε Σ |terms| of the larger (measured rounding: a few ε Σ |terms|).
-_AGREE = 100.0
+# scale ε k⁺ Σ |terms| of the larger: each term is a product of k⁺ factors, each rounded.
+# (One unit weight beside 297 of 1e-12, x = 8.07: the sums of 56, 80 and 112 nodes are
+# 2e-11, 5e-11 and 1e-7 off, 0.3-0.6 of that scale.)
+_AGREE = 10.0
+
+
+def _effective_node_count(u: np.ndarray) -> np.ndarray:
+    """:func:`_node_count` for the effective number of weights ``(Σu)² / Σu²`` per row.
+
+    Q's relative spread is ``sqrt(2 / k_eff)``; k equal weights have ``k_eff = k`` and so
+    keep their node count. No row starts its ladder below it: for many equal weights the
+    sums of fewer nodes are off by O(1) and vary with x, so that two of them can agree by
+    chance (k = 200 at x = 169.972 had settled at N = 40 on P = 1 against 0.061)."""
+    total = u.sum(axis=1)
+    squares = (u * u).sum(axis=1)
+    k_eff = np.divide(total * total, squares, out=np.zeros_like(total), where=squares > 0)
+    n = np.ceil(20.0 + 6.0 * np.sqrt(k_eff)).astype(np.int64)
+    return np.where(k_eff <= 10, 28, n + n % 2)
 
 
 def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,33 +147,48 @@ def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     k = 300) is far too many where a few weights dominate many small ones: the terms grow
     like ``e^(0.17 N)`` and their rounding (4e-7 at N = 124 for one unit weight beside 297
     of 1e-12) swamps a quadrature error that fewer nodes already make negligible. So the
-    node counts of _LADDER are tried in turn, and a row stops at the first count whose sum
-    agrees with the previous one to within _AGREE times its rounding scale: the quadrature
-    error, which falls like ``3.89^(−N)``, is then below that level too. A row that never
-    settles keeps its :func:`_node_count`. Each row is decided on its own values, so it
-    gives the same bits alone or in any batch.
+    node counts of _LADDER from the row's :func:`_effective_node_count` up are tried in
+    turn, its own :func:`_node_count` last, and a row settles on the first count whose sum
+    agrees with those of the counts below and above it, each pair to within _AGREE times
+    the larger count's rounding scale ``ε k⁺ Σ |terms|``: the quadrature error, which falls like
+    ``3.89^(−N)``, is then below that level, and two sums that are both wrong would have
+    to cross twice at the same x. A row that never settles keeps the sum of its
+    :func:`_node_count`. Each row is decided on its own values, so it gives the same bits
+    alone or in any batch.
     """
     m = u.shape[0]
     top = _node_count(u)
+    floor = np.minimum(_effective_node_count(u), top)
     value, nodes = np.empty(m), top.copy()
     settled = np.zeros(m, dtype=bool)
-    previous = np.full(m, np.nan)
-    pending = np.arange(m)
+    eps = np.finfo(float).eps
+    positive = np.count_nonzero(u, axis=1)
+    # Per row: the sums of the last two counts tried, and whether the last pair agreed.
+    last, before, agreed = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, dtype=bool)
+    last_level = np.zeros(m, dtype=np.int64)
+
+    def step(rows: np.ndarray, level: np.ndarray | int) -> None:
+        levels = np.broadcast_to(np.asarray(level), rows.shape)
+        for lv in np.unique(levels):
+            part = rows[levels == lv]
+            current, scale = _contour_terms_at(u[part], int(lv))
+            agree = np.abs(current - last[part]) <= _AGREE * eps * positive[part] * scale  # NaN: False
+            done = agree & agreed[part]  # three counts in a row agree: the middle one
+            value[part[done]], nodes[part[done]] = last[part[done]], last_level[part[done]]
+            settled[part[done]] = True
+            before[part], last[part], agreed[part], last_level[part] = last[part], current, agree, lv
+
     for level in _LADDER:
-        pending = pending[top[pending] > level]  # a row tries only counts below its own
-        if not len(pending):
-            break
-        current, scale = _contour_terms_at(u[pending], level)
-        done = np.abs(current - previous[pending]) <= _AGREE * np.finfo(float).eps * scale  # NaN: False
-        value[pending[done]], nodes[pending[done]] = current[done], level
-        settled[pending[done]] = True
-        previous[pending] = current
-        pending = pending[~done]
-    # The rest at their own node count, grouped so that each group is one evaluation.
+        rows = np.flatnonzero(~settled & (floor <= level) & (top > level))
+        if len(rows):
+            step(rows, level)
+    # Each unsettled row's own count: the last chance for its ladder to settle, and else
+    # its value (that count's sum, as for equal weights).
     rest = np.flatnonzero(~settled)
-    for level in np.unique(top[rest]):
-        rows = rest[top[rest] == level]
-        value[rows] = _contour_terms_at(u[rows], int(level))[0]
+    if len(rest):
+        step(rest, top[rest])
+        plain = rest[~settled[rest]]
+        value[plain], nodes[plain] = last[plain], top[plain]
     return value, nodes
 
 
