@@ -94,16 +94,29 @@ def measure_root(seeds: int = 10) -> dict[str, Any]:
             "tangent_hull_gap_median": statistics.median(both_gaps)}
 
 
-def measure_curvature(seed: int = 0, milp_limit: float = 120.0) -> dict[str, Any]:
+def _root_milp(problem) -> tuple[Any, float, np.ndarray]:
+    """The LP of the tangent search started from the repaired cheapest grades (returned
+    too), its root converged and its one-hot columns made integer (a MILP over the root's
+    rows), and that root's bound."""
     import highspy
 
-    problem = scaling_instance(seed, 40, 24)
-    cheapest = np.array([int(np.argmin(c)) for c in problem.costs])
-    incumbent = _repair(problem, cheapest)
+    incumbent = _repair(problem, problem.cheapest())
     lp = branching._CutLP(problem, incumbent)
     root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
+    lp.h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
+    return lp, root, incumbent
+
+
+def _mixed(problem, x: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """The components whose LP weights ``x`` use two grades or more, with the grade indices used."""
+    used = ((j, np.flatnonzero(x[problem.offsets[j]:problem.offsets[j + 1]] > 1e-6)) for j in range(problem.n_components))
+    return [(j, u) for j, u in used if len(u) > 1]
+
+
+def measure_curvature(seed: int = 0, milp_limit: float = 120.0) -> dict[str, Any]:
+    problem = scaling_instance(seed, 40, 24)
+    lp, root, incumbent = _root_milp(problem)
     h = lp.h
-    h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
     h.setOptionValue("time_limit", milp_limit)
     t0 = time.perf_counter()
     h.run()
@@ -133,13 +146,8 @@ def measure_mixing(seed: int = 0) -> dict[str, Any]:
     start = _repair(problem, problem.indices_of(best.grades))
     lp = branching._CutLP(problem, start)
     root, x, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
-    mixes = []
-    for j in range(problem.n_components):
-        seg = x[problem.offsets[j]:problem.offsets[j + 1]]
-        used = np.flatnonzero(seg > 1e-6)
-        if len(used) > 1:
-            mixes.append({"component": problem.components[j], "weights": {int(g): float(seg[g]) for g in used},
-                          "span": int(used[-1] - used[0])})
+    mixes = [{"component": problem.components[j], "weights": {int(g): float(x[problem.offsets[j] + g]) for g in used},
+              "span": int(used[-1] - used[0])} for j, used in _mixed(problem, x)]
     return {"instance": f"20 components x 6 constraints, seed {seed}", "seed": seed,
             "components": problem.n_components, "optimum": best.cost, "optimal": best.optimal,
             "root_bound": root, "root_gap": (best.cost - root) / best.cost, "fractional": len(mixes),
@@ -222,11 +230,7 @@ def measure_targets(seeds: int = 10, limit: float = 10.0, neighbourhoods: int = 
         incumbent = problem.indices_of(res.grades)
         lp = branching._CutLP(problem, incumbent)
         root, x, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
-        spans = []
-        for j in range(problem.n_components):
-            used = np.flatnonzero(x[problem.offsets[j]:problem.offsets[j + 1]] > 1e-6)
-            if len(used) > 1:
-                spans.append((int(used[-1] - used[0]), int(used[0])))
+        spans = [(int(used[-1] - used[0]), int(used[0])) for _, used in _mixed(problem, x)]
         # Every grade combination of `size` random components, the others at the incumbent's
         # grades: the cheapest passing one, if any is cheaper than the incumbent.
         rng = np.random.default_rng(seed)
@@ -264,12 +268,9 @@ def measure_outer(seed: int = 0, limit: float = 45.0) -> dict[str, Any]:
     import highspy
 
     problem = scaling_instance(seed, 40, 24)
-    incumbent = _repair(problem, problem.cheapest())
-    lp = branching._CutLP(problem, incumbent)
     start = time.perf_counter()
-    root, _, _ = lp.bound(problem.tightest(), np.array(problem.n_grades) - 1, rounds=_CONVERGED)
+    lp, root, _ = _root_milp(problem)
     h, tc = lp.h, lp.tangent
-    h.changeColsIntegrality(lp.n, lp.cols, np.array([highspy.HighsVarType.kInteger] * lp.n))
     tight = tc.onehot(problem.tightest())
     phi_tight = float((tc.log_values(tight) - tc.log_target).min())
     bounds, passed = [], False
@@ -426,13 +427,10 @@ def readme_block(record: dict[str, Any]) -> str:
     return "\n".join(textwrap.wrap(text, width=90)) + "\n"
 
 
-def _span(values: list[float]) -> str:
-    lo, hi = min(values), max(values)
-    return f"{lo:.1%}" if f"{lo:.1%}" == f"{hi:.1%}" else f"{lo:.1%}–{hi:.1%}"
-
-
-def _count_span(values: list[int]) -> str:
-    return f"{min(values)}" if min(values) == max(values) else f"{min(values)}–{max(values)}"
+def _span(values: list[float], fmt: str = ".1%") -> str:
+    """``lo–hi`` of the values as printed, or one value where both print alike."""
+    lo, hi = format(min(values), fmt), format(max(values), fmt)
+    return lo if lo == hi else f"{lo}–{hi}"
 
 
 def _targets_text(tg: dict[str, Any]) -> str:
@@ -452,8 +450,8 @@ def _targets_text(tg: dict[str, Any]) -> str:
     lowest = min(rows, key=lambda row: row["target"])
     if low and high:
         text += (
-            f" The roots of the low targets mix more grades: {_count_span([r['skipping'] for r in low])} of their "
-            f"components mix grades two or more apart, against {_count_span([r['skipping'] for r in high])} at p ≥ 0.9."
+            f" The roots of the low targets mix more grades: {_span([r['skipping'] for r in low], 'd')} of their "
+            f"components mix grades two or more apart, against {_span([r['skipping'] for r in high], 'd')} at p ≥ 0.9."
         )
     text += (
         f" At p = {lowest['target']:.2f} (seed {lowest['seed']}) {lowest['fractional']} components are fractional, "
@@ -461,7 +459,6 @@ def _targets_text(tg: dict[str, Any]) -> str:
         "grade with a looser one two or more grades away."
     )
     better = [row for row in rows if row["neighbourhood_cost"] < row["cost"]]
-
     text += (
         f" The incumbents are not what is missing: {_count(tg['neighbourhoods'])} random neighbourhoods of "
         f"{tg['neighbourhood_size']} components per seed (every combination of their grades, "
@@ -485,14 +482,15 @@ def _outer_text(oa: dict[str, Any], long: dict[str, Any], targets: dict[str, Any
     cost = long["cost"]
     gap = (cost - oa["milp_bounds"][-1]) / cost
     tree_gap, tree_s = long["gap"], long["seconds"]
-    same = [row for row in (targets or {}).get("rows", []) if f"seed {row['seed']}" == oa["instance"].split(", ")[-1]]
+    label = oa["instance"].split(", ")[-1]  # "seed k"
+    same = [row for row in (targets or {}).get("rows", []) if f"seed {row['seed']}" == label]
     if same:
         # Against the same best assignment, so that the two gaps compare bounds only.
         tree_gap, tree_s = (cost - same[0]["lower_bound"]) / cost, targets["time_limit_s"]
     verdict = "falls short of the tree" if gap > tree_gap else "does better than the tree"
     return (
         f" Outer approximation, the MILP over the root's rows solved again with each optimum's own tangent rows, "
-        f"{verdict}: on {oa['instance'].split(', ')[-1]} it makes {oa['milps']} MILP solves in {oa['seconds']:.0f} s "
+        f"{verdict}: on {label} it makes {oa['milps']} MILP solves in {oa['seconds']:.0f} s "
         f"and ends {gap:.1%} below the best assignment found, the branch and bound {tree_gap:.1%} below after "
         f"{tree_s:.0f} s: each MILP starts its own tree again, and the rows at one optimum move its bound little."
     )

@@ -494,8 +494,8 @@ def test_wilson_bad_input_raises(args):
 
 @pytest.mark.parametrize("count", [20, 297])
 def test_three_dominant_weights_beside_many_tiny_ones_are_a_shifted_chi_square(count):
-    # Each form settles at the fewest nodes whose sum the next count confirms; the gradient
-    # takes the same nodes, so that value and gradient agree, and the gradient is the
+    # Each form settles on the middle of the first three node counts whose sums agree; the
+    # gradient takes the same nodes, so that value and gradient agree, and the gradient is the
     # derivative of the value (central differences in each eigenvalue).
     from allocator.prob import ball_probability_gradient
 

@@ -34,7 +34,7 @@ Error budget
 ------------
 * quadrature: ``3.89^(−N)`` times the size of the integrand; N = 28 for k ≤ 10
   weights. For more weights the distribution concentrates, the nearest branch
-  point moves to ``z ≈ −k/2`` and N grows like ``6 √k`` (see :func:`_node_count`),
+  point moves to ``z ≈ −k/2`` and N grows like ``6 √k`` (see :func:`_nodes_for`),
   keeping the error under 1e-12 against the χ²_k CDF up to k = 20 and under 1e-11 up
   to k = 300 positive weights (9e-12 at 300, on 120 quantiles from 1e-9 to 1 − 1e-9;
   zeros are factors of exactly 1 and do not count). Beyond that the rounding below
@@ -100,24 +100,23 @@ _PSD_RTOL = 1e-10
 _SYM_RTOL = 1e-9
 
 
-def _node_count(u: np.ndarray) -> np.ndarray:
-    """Contour points N per row of u (m, k), from the row's positive weights k⁺.
+def _nodes_for(counts: np.ndarray) -> np.ndarray:
+    """Contour points N per form, from its number of positive weights k⁺ (``counts``).
 
     N = 28 keeps the quadrature error near 1e-15 for k⁺ ≤ 10. More equal weights
     concentrate Q around its mean, putting a branch point of order k/2 at z ≈ −k/2,
-    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k⁺ keeps it well
-    inside, measured against the χ²_k CDF up to k = 300. Zeros are factors of 1 and do not
-    count: counting them would stretch the contour, whose right end ``e^(0.17 N)`` must
-    then cancel (three unit weights beside 997 zeros had come out 0.19 off; beside 47 zeros
-    in a batch with a row of 50 weights, 3e-11).
+    close to the left end of the contour (Re z ≈ −1.36 N); N ≈ 20 + 6 √k⁺ (even) keeps it
+    well inside, measured against the χ²_k CDF up to k = 300. Zeros are factors of 1 and
+    do not count: counting them would stretch the contour, whose right end ``e^(0.17 N)``
+    must then cancel (three unit weights beside 997 zeros had come out 0.19 off; beside 47
+    zeros in a batch with a row of 50 weights, 3e-11).
     """
-    counts = np.count_nonzero(u, axis=1)
     n = np.ceil(20.0 + 6.0 * np.sqrt(counts)).astype(np.int64)
     return np.where(counts <= 10, 28, n + n % 2)
 
 
 # Node counts tried, from the fewest up, for rows of more than 10 positive weights (see
-# _settled_nodes); every row ends at its _node_count at the latest.
+# _settled_nodes); every row ends at its _nodes_for count at the latest.
 _LADDER = (28, 40, 56, 80, 112, 160, 224)
 # Two node counts agree when their sums differ by at most this many times the rounding
 # scale ε k⁺ Σ |terms| of the larger: each term is a product of k⁺ factors, each rounded.
@@ -127,7 +126,7 @@ _AGREE = 10.0
 
 
 def _effective_node_count(u: np.ndarray) -> np.ndarray:
-    """:func:`_node_count` for the effective number of weights ``(Σu)² / Σu²`` per row.
+    """:func:`_nodes_for` the effective number of weights ``(Σu)² / Σu²`` per row.
 
     Q's relative spread is ``sqrt(2 / k_eff)``; k equal weights have ``k_eff = k`` and so
     keep their node count. No row starts its ladder below it: for many equal weights the
@@ -135,36 +134,34 @@ def _effective_node_count(u: np.ndarray) -> np.ndarray:
     chance (k = 200 at x = 169.972 had settled at N = 40 on P = 1 against 0.061)."""
     total = u.sum(axis=1)
     squares = (u * u).sum(axis=1)
-    k_eff = np.divide(total * total, squares, out=np.zeros_like(total), where=squares > 0)
-    n = np.ceil(20.0 + 6.0 * np.sqrt(k_eff)).astype(np.int64)
-    return np.where(k_eff <= 10, 28, n + n % 2)
+    return _nodes_for(np.divide(total * total, squares, out=np.zeros_like(total), where=squares > 0))
 
 
 def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per row of u (m, k > 10): the contour sum and the node count it was taken with.
 
-    The node count that keeps equal weights accurate (:func:`_node_count`, up to ~124 for
+    The node count that keeps equal weights accurate (:func:`_nodes_for`, up to ~124 for
     k = 300) is far too many where a few weights dominate many small ones: the terms grow
     like ``e^(0.17 N)`` and their rounding (4e-7 at N = 124 for one unit weight beside 297
     of 1e-12) swamps a quadrature error that fewer nodes already make negligible. So the
     node counts of _LADDER from the row's :func:`_effective_node_count` up are tried in
-    turn, its own :func:`_node_count` last, and a row settles on the first count whose sum
+    turn, its own :func:`_nodes_for` last, and a row settles on the first count whose sum
     agrees with those of the counts below and above it, each pair to within _AGREE times
     the larger count's rounding scale ``ε k⁺ Σ |terms|``: the quadrature error, which falls like
     ``3.89^(−N)``, is then below that level, and two sums that are both wrong would have
     to cross twice at the same x. A row that never settles keeps the sum of its
-    :func:`_node_count`. Each row is decided on its own values, so it gives the same bits
+    :func:`_nodes_for`. Each row is decided on its own values, so it gives the same bits
     alone or in any batch.
     """
     m = u.shape[0]
-    top = _node_count(u)
+    positive = np.count_nonzero(u, axis=1)
+    top = _nodes_for(positive)
     floor = np.minimum(_effective_node_count(u), top)
     value, nodes = np.empty(m), top.copy()
     settled = np.zeros(m, dtype=bool)
     eps = np.finfo(float).eps
-    positive = np.count_nonzero(u, axis=1)
-    # Per row: the sums of the last two counts tried, and whether the last pair agreed.
-    last, before, agreed = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, dtype=bool)
+    # Per row: the sum of the last count tried, that count, and whether it agreed with the one before.
+    last, agreed = np.full(m, np.nan), np.zeros(m, dtype=bool)
     last_level = np.zeros(m, dtype=np.int64)
 
     def step(rows: np.ndarray, level: np.ndarray | int) -> None:
@@ -176,7 +173,7 @@ def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             done = agree & agreed[part]  # three counts in a row agree: the middle one
             value[part[done]], nodes[part[done]] = last[part[done]], last_level[part[done]]
             settled[part[done]] = True
-            before[part], last[part], agreed[part], last_level[part] = last[part], current, agree, lv
+            last[part], agreed[part], last_level[part] = current, agree, lv
 
     for level in _LADDER:
         rows = np.flatnonzero(~settled & (floor <= level) & (top > level))
@@ -192,14 +189,10 @@ def _settled_nodes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return value, nodes
 
 
-def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object],
-                   nodes: np.ndarray | None = None) -> object:
-    """``evaluate(rows, N)`` over the rows of u grouped by their node count (``nodes``, by
-    default :func:`_node_count`), so that a row gives the same bits alone or in any batch;
-    results are arrays (or tuples of arrays) whose first axis is the row."""
-    if u.shape[1] <= 10 or u.shape[0] == 0:
-        return evaluate(u, 28)
-    n = _node_count(u) if nodes is None else nodes
+def _by_node_count(u: np.ndarray, evaluate: Callable[[np.ndarray, int], object], n: np.ndarray) -> object:
+    """``evaluate(rows, N)`` over the rows of u grouped by their node counts ``n``, so that a
+    row gives the same bits alone or in any batch; results are arrays (or tuples of arrays)
+    whose first axis is the row."""
     levels = np.unique(n)
     if len(levels) == 1:
         return evaluate(u, int(levels[0]))
@@ -402,10 +395,11 @@ def _contour_sum_gradient(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     derivative is the Bromwich integral of another transform analytic off the negative real
     axis, so the same contour and nodes give it with the same kind of error.
     """
+    if u.shape[1] <= 10 or u.shape[0] == 0:
+        return _contour_sum_gradient_at(u, 28)
     # At the node counts the values settle at (_settled_nodes), so that value and gradient
     # come from the same rule.
-    nodes = _settled_nodes(u)[1] if u.shape[1] > 10 and u.shape[0] else None
-    return _by_node_count(u, _contour_sum_gradient_at, nodes)  # type: ignore[return-value]
+    return _by_node_count(u, _contour_sum_gradient_at, _settled_nodes(u)[1])  # type: ignore[return-value]
 
 
 def _contour_sum_gradient_at(u: np.ndarray, nodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -615,7 +609,7 @@ def _round_off_zeroed(lam: np.ndarray) -> np.ndarray:
     """Eigenvalues (m, d) with round-off negatives set to zero and, for d > 10, the positive
     ones within eigvalsh's round-off of zero (``d ε λ_max``) as well: a rank-3 covariance of
     size 400 has ~397 residues near 1e-17, which would count as weights and stretch the
-    contour (see :func:`_node_count`). Up to d = 10 the node count is fixed and the
+    contour (see :func:`_nodes_for`). Up to d = 10 the node count is fixed and the
     values are the same bits as before."""
     lam = np.maximum(lam, 0.0)
     d = lam.shape[-1]
