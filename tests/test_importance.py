@@ -34,6 +34,15 @@ def _linear(a: np.ndarray):
     return lambda delta: np.linalg.norm(delta @ a.T, axis=1)
 
 
+def _radius_of(cov: np.ndarray, p_fail: float) -> float:
+    """The radius whose exact first-order tail is ``p_fail`` (bisection on the exact CDF)."""
+    lo, hi = 0.0, 10.0 * float(np.sqrt(np.trace(cov)))
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
 def _se(est: importance.ImportanceEstimate) -> float:
     return (est.ci_fail[1] - est.ci_fail[0]) / (2 * 1.959964)
 
@@ -61,12 +70,7 @@ def test_anisotropic_linear_model_against_the_generalized_chi_square(p_fail: flo
     a = u @ np.diag([0.03, 0.012, 0.004]) @ v.T
     scale = rng.uniform(0.5, 2.0, 9)
     cov = (a * scale**2) @ a.T
-    # The radius whose exact first-order tail is p_fail (bisection on the exact CDF).
-    lo, hi = 0.0, 1.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
-    r = 0.5 * (lo + hi)
+    r = _radius_of(cov, p_fail)
     truth = 1.0 - ball_probability(cov, r)
     assert truth == pytest.approx(p_fail, rel=1e-3)
     est = importance.failure_probability(_linear(a), a, scale, r, samples=100_000, seed=4)
@@ -131,12 +135,7 @@ def _machines(written: allocator.Machine) -> list[allocator.Machine]:
 
 
 def _radius_for(machine, scheme, station, pose, p_fail: float) -> float:
-    cov = exact.covariance(machine, scheme, station=station, pose=pose)
-    lo, hi = 0.0, 10.0 * float(np.sqrt(np.trace(cov)))
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if 1.0 - ball_probability(cov, mid) > p_fail else (lo, mid)
-    return 0.5 * (lo + hi)
+    return _radius_of(exact.covariance(machine, scheme, station=station, pose=pose), p_fail)
 
 
 def test_first_order_chain_of_every_machine_against_its_exact_value(written) -> None:
@@ -150,19 +149,24 @@ def test_first_order_chain_of_every_machine_against_its_exact_value(written) -> 
         assert abs(est.p_fail - est.p_fail_first_order) <= Z_CHECK * _se(est), machine.name
 
 
+def _against_plain_monte_carlo(machine: allocator.Machine, seed: int) -> importance.ImportanceEstimate:
+    scheme = next(iter(machine.schemes))
+    crit = exact.critical_pose(machine, scheme, radius=0.05)
+    r = _radius_for(machine, scheme, crit.station, crit.pose, 5e-3)
+    mc = montecarlo.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                             samples=2_000_000, seed=seed)
+    est = importance.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                              samples=40_000, seed=seed)
+    p_mc = 1.0 - mc.p
+    se_mc = np.sqrt(p_mc * (1 - p_mc) / mc.samples)
+    assert abs(est.p_fail - p_mc) <= Z_CHECK * np.hypot(se_mc, _se(est)), machine.name
+    assert est.chain == "nonlinear" and est.p == pytest.approx(1.0 - est.p_fail)
+    return est
+
+
 def test_nonlinear_chain_against_plain_monte_carlo(written) -> None:
     for machine in (allocator.load_model("shoe_last"), written):
-        scheme = next(iter(machine.schemes))
-        crit = exact.critical_pose(machine, scheme, radius=0.05)
-        r = _radius_for(machine, scheme, crit.station, crit.pose, 5e-3)
-        mc = montecarlo.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
-                                 samples=2_000_000, seed=5)
-        est = importance.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
-                                  samples=40_000, seed=5)
-        p_mc = 1.0 - mc.p
-        se_mc = np.sqrt(p_mc * (1 - p_mc) / mc.samples)
-        assert abs(est.p_fail - p_mc) <= Z_CHECK * np.hypot(se_mc, _se(est)), machine.name
-        assert est.chain == "nonlinear" and est.p == pytest.approx(1.0 - est.p_fail)
+        assert not _against_plain_monte_carlo(machine, seed=5).correlated
 
 
 def test_bad_input_is_one_clear_error() -> None:
@@ -198,27 +202,110 @@ def test_cli_uniform_with_is_is_one_line(capsys: pytest.CaptureFixture[str]) -> 
     assert code == 2 and len(err.splitlines()) == 1 and "allowed: 'normal'" in err
 
 
-def test_correlated_or_shaped_model_is_refused_not_ignored(tmp_path) -> None:
-    # The proposal assumes independent normal errors: a model file that says otherwise
-    # must stop with one line rather than give a number for another model.
+def test_shaped_model_is_refused_not_ignored(tmp_path) -> None:
+    # The proposal assumes normal errors: a model file that says otherwise must stop with
+    # one line rather than give a number for another model.
     from allocator.model import builtin_models
 
     text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
     pose = {"x": 0.0, "y": 0.0, "z": 0.0}
-    corr = tmp_path / "corr.toml"
-    corr.write_text(text + '\n[[correlations]]\nparameters = ["table-column.mot.a?"]\ncoefficient = 0.6\n',
-                    encoding="utf-8")
     shaped = tmp_path / "shaped.toml"
     shaped.write_text(text.replace('[components."y axis"]', '[components."y axis"]\ndistribution = "uniform"', 1),
                       encoding="utf-8")
-    for path in (corr, shaped):
-        machine = allocator.load_model(path)
-        for distribution in ("model", "normal") if path is corr else ("model",):
-            with pytest.raises(AllocatorError, match="correlated or non-normal"):
-                importance.simulate(machine, "standard", station=1, pose=pose, samples=1000,
-                                    distribution=distribution)
+    machine = allocator.load_model(shaped)
+    with pytest.raises(AllocatorError, match="non-normal errors .*'uniform'"):
+        importance.simulate(machine, "standard", station=1, pose=pose, samples=1000, distribution="model")
+    # "normal" overrides the shape, as in the other methods.
+    assert importance.simulate(machine, "standard", station=1, pose=pose, samples=1000,
+                               distribution="normal").samples == 1000
     # The shipped file has neither: "model" is the same as "normal".
     plain = allocator.load_model("vmc_3axis")
     a = importance.simulate(plain, "standard", station=1, pose=pose, samples=5000, seed=3, distribution="model")
     b = importance.simulate(plain, "standard", station=1, pose=pose, samples=5000, seed=3, distribution="normal")
-    assert a.p_fail == b.p_fail
+    assert a.p_fail == b.p_fail and not a.correlated
+
+
+def _factor(corr: np.ndarray) -> np.ndarray:
+    lam, vec = np.linalg.eigh(corr)
+    return vec * np.sqrt(np.clip(lam, 0.0, None))
+
+
+@pytest.mark.parametrize("p_fail", [1e-3, 1e-6, 1e-9])
+def test_correlated_linear_model_against_the_generalized_chi_square(p_fail: float) -> None:
+    rng = np.random.default_rng(8)
+    a = rng.standard_normal((3, 7)) * 0.01
+    scale = rng.uniform(0.5, 2.0, 7)
+    # ρ = 0.9 within {0, 1, 2}, ρ = -0.4 for the pair {3, 4}, 5 and 6 independent.
+    corr = np.eye(7)
+    corr[:3, :3] = 0.9 + 0.1 * np.eye(3)
+    corr[3, 4] = corr[4, 3] = -0.4
+    fac = _factor(corr)
+    assert np.allclose(fac @ fac.T, corr)
+    cov = (a * scale) @ corr @ (a * scale).T
+    r = _radius_of(cov, p_fail)
+    truth = 1.0 - ball_probability(cov, r)
+    independent = 1.0 - ball_probability((a * scale**2) @ a.T, r)
+    est = importance.failure_probability(_linear(a), a, scale, r, samples=100_000, seed=6, factor=fac)
+    assert abs(est.p_fail - truth) <= Z_CHECK * _se(est)
+    assert est.relative_half_width <= 0.10
+    # The correlations matter here: ignoring them would be far outside the interval.
+    assert abs(independent - truth) > 20 * _se(est)
+    # F = I is the independent estimator, bit for bit.
+    plain = importance.failure_probability(_linear(a), a, scale, r, samples=20_000, seed=6)
+    same = importance.failure_probability(_linear(a), a, scale, r, samples=20_000, seed=6, factor=np.eye(7))
+    assert plain.p_fail == pytest.approx(same.p_fail, rel=1e-12)
+
+
+def test_a_bad_factor_is_one_clear_error() -> None:
+    a = np.eye(3)
+    with pytest.raises(AllocatorError, match=r"factor shape \(2, 2\) for 3 parameters"):
+        importance.failure_probability(_linear(a), a, np.ones(3), 1.0, samples=100, factor=np.eye(2))
+
+
+def _correlated(text: str, machine: allocator.Machine, tmp_path, name: str, rho: float = 0.8) -> allocator.Machine:
+    # Every parameter of the component with the most parameters, correlated pairwise.
+    comp = max(machine.components, key=lambda c: len(machine.components[c].parameters))
+    path = tmp_path / f"{name}_corr.toml"
+    path.write_text(text + f'\n[[correlations]]\ncomponents = ["{comp}"]\ncoefficient = {rho}\n', encoding="utf-8")
+    return allocator.load_model(path)
+
+
+def _correlated_machines(written: allocator.Machine, tmp_path) -> list[allocator.Machine]:
+    from allocator.model import builtin_models
+
+    texts = {n: builtin_models()[n].read_text(encoding="utf-8") for n in ("shoe_last", "vmc_3axis", "five_axis")}
+    out = [_correlated(t, allocator.load_model(n), tmp_path, n) for n, t in texts.items()]
+    return out + [_correlated(model_text(2), written, tmp_path, "written")]
+
+
+def test_correlated_machines_first_order_chain_against_their_exact_value(written, tmp_path) -> None:
+    for machine in _correlated_machines(written, tmp_path):
+        assert machine.correlations, machine.name
+        scheme = next(iter(machine.schemes))
+        crit = exact.critical_pose(machine, scheme, radius=0.05)
+        r = _radius_for(machine, scheme, crit.station, crit.pose, 1e-6)
+        est = importance.simulate(machine, scheme, station=crit.station, pose=crit.pose, radius=r,
+                                  samples=30_000, seed=12, chain="first-order")
+        # Its first-order value is the exact one of the correlated model, not of the independent one.
+        assert est.correlated and est.p_fail_first_order == pytest.approx(1e-6, rel=1e-3), machine.name
+        assert abs(est.p_fail - est.p_fail_first_order) <= Z_CHECK * _se(est), machine.name
+
+
+def test_correlated_nonlinear_chain_against_plain_monte_carlo(written, tmp_path) -> None:
+    for machine in _correlated_machines(written, tmp_path)[1::3]:  # vmc_3axis and the written machine
+        assert _against_plain_monte_carlo(machine, seed=7).correlated
+
+
+def test_cli_method_is_on_a_correlated_model(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    from allocator.model import builtin_models
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    machine = _correlated(text, allocator.load_model("vmc_3axis"), tmp_path, "cli")
+    path = tmp_path / "cli_corr.toml"
+    code = main(["simulate", str(path), "--station", "1", "--pose", "x=0,y=0,z=0", "--radius", "0.05",
+                 "--method", "is", "--samples", "20000", "--seed", "2", "--json"])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    cov = exact.covariance(machine, "standard", station=1, pose={"x": 0.0, "y": 0.0, "z": 0.0})
+    assert data["is"]["correlated"] is True
+    assert data["is"]["p_fail_first_order"] == pytest.approx(1.0 - ball_probability(cov, 0.05), rel=1e-9)

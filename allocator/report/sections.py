@@ -340,15 +340,17 @@ def rare_failures(
     """Importance sampling on the nonlinear chain against the exact first-order failure probability.
 
     For each level the radius is set so that the first-order ``P(e_v > r)`` takes it; None
-    when the model's errors are correlated or not normal (the estimator needs independent
-    normal errors).
+    when some of the model's errors are not normal (the estimator needs normal errors,
+    independent or correlated).
     """
+    from allocator.errors import AllocatorError
     from allocator.model.tolerances import resolve_grades
     from allocator.synthesis import exact, importance
-    from allocator.synthesis.montecarlo import transform_for
 
     assignment = resolve_grades(machine, grades)
-    if transform_for(machine, assignment, error_model(machine, station).parameters, "model") is not None:
+    try:
+        importance.normal_factor(machine, assignment, error_model(machine, station).parameters, "model")
+    except AllocatorError:
         return None
     cov = exact.covariance(machine, assignment, station=station, pose=pose)
     rows = []

@@ -8,7 +8,9 @@ Method (directional importance sampling)
 ----------------------------------------
 Write ``δ = s ⊙ z`` with ``z ~ N(0, I_n)`` (normal parameters, ``s`` = σ). To first
 order ``e = A z`` with ``A = J diag(s)`` (3 × n), whose thin SVD ``A = U diag(σ_i) Vᵀ``
-has ``k ≤ 3`` non-zero singular values. Split ``z = V y + z_⊥`` with ``y = Vᵀ z``:
+has ``k ≤ 3`` non-zero singular values. Correlated normal parameters, ``δ = s ⊙ (F z)``
+with ``F Fᵀ`` their correlation matrix, are the same problem with ``A = J diag(s) F``:
+``z`` stays standard normal, and only the map from ``z`` to ``δ`` changes. Split ``z = V y + z_⊥`` with ``y = Vᵀ z``:
 under the nominal law ``y ~ N(0, I_k)`` and ``z_⊥`` are independent, and the first-order
 error depends on ``y`` alone. Write ``y = R u`` with ``u`` uniform on the unit sphere
 and ``R ~ χ_k`` independent of ``u``. In direction ``u`` the first-order failure set is
@@ -60,7 +62,7 @@ from allocator.synthesis.montecarlo import transform_for
 
 stats = _lazy_module("scipy.stats")
 
-__all__ = ["ImportanceEstimate", "failure_probability", "radius_for_failure", "simulate", "CHUNK", "DEFAULT_MARGIN", "DEFAULT_SAMPLES"]
+__all__ = ["ImportanceEstimate", "failure_probability", "normal_factor", "radius_for_failure", "simulate", "CHUNK", "DEFAULT_MARGIN", "DEFAULT_SAMPLES"]
 
 CHUNK = 1 << 15
 """Samples per chunk; chunk ``c`` draws from child ``c`` of the seed (defines the numbers)."""
@@ -117,6 +119,7 @@ class ImportanceEstimate:
     station: str = ""
     pose: dict[str, float] | None = None
     chain: str = "nonlinear"
+    correlated: bool = False
     elapsed_s: float = 0.0
 
     @property
@@ -142,7 +145,7 @@ class ImportanceEstimate:
             "seed": self.seed, "rank": self.rank, "margin": self.margin,
             "min_radius_ratio": self.min_radius_ratio, "radius": self.radius,
             "p_fail_first_order": self.p_fail_first_order, "station": self.station,
-            "pose": self.pose, "chain": self.chain, "distribution": "normal",
+            "pose": self.pose, "chain": self.chain, "distribution": "normal", "correlated": self.correlated,
             "relative_half_width": self.relative_half_width, "elapsed_s": self.elapsed_s,
         }
 
@@ -166,8 +169,9 @@ def failure_probability(
     samples: int = DEFAULT_SAMPLES,
     seed: int = 0,
     margin: float = DEFAULT_MARGIN,
+    factor: np.ndarray | None = None,
 ) -> ImportanceEstimate:
-    """``P(‖f(δ)‖ > radius)`` for ``δ_k ~ N(0, scale_k²)`` by directional importance sampling.
+    """``P(‖f(δ)‖ > radius)`` for ``δ = scale ⊙ (factor z)``, ``z ~ N(0, I)``, by directional importance sampling.
 
     Parameters
     ----------
@@ -184,6 +188,9 @@ def failure_probability(
         Number of draws and their seed (same seed, same numbers).
     margin
         Truncation at ``(1 − margin)`` times the first-order failure radius.
+    factor
+        ``F`` (n, m) with ``F Fᵀ`` the parameters' correlation matrix; None (the default)
+        for independent parameters, ``F = I``.
 
     Returns
     -------
@@ -198,15 +205,20 @@ def failure_probability(
             f"importance sampling: jacobian shape {jac.shape} and scale shape {s.shape}; "
             "allowed: a finite (d, n) Jacobian and n finite sigmas"
         )
+    fac = None if factor is None else np.asarray(factor, dtype=float)
+    if fac is not None and (fac.ndim != 2 or fac.shape[0] != s.size or not np.all(np.isfinite(fac))):
+        raise AllocatorError(f"importance sampling: factor shape {fac.shape} for {s.size} parameters; "
+                             f"allowed: a finite ({s.size}, m) matrix F whose F Fᵀ is their correlation matrix")
     start = time.perf_counter()
-    _, sv, vt = np.linalg.svd(jac * s, full_matrices=False)
+    a = jac * s if fac is None else (jac * s) @ fac
+    _, sv, vt = np.linalg.svd(a, full_matrices=False)
     keep = sv > _RANK_RTOL * (sv[0] if sv.size else 0.0)
     sv, vt = sv[keep], vt[keep]
     k = int(sv.size)
     if k == 0:
         raise AllocatorError("importance sampling: the first-order error is identically zero at this pose "
                              "(all sigmas or the Jacobian vanish); allowed: a pose where some error moves the tool")
-    n = s.size
+    n = s.size if fac is None else fac.shape[1]
     r = float(radius)
     kappa = 1.0 - float(margin)
     total, total_sq, fails, closest, w_max = 0.0, 0.0, 0, math.inf, 0.0
@@ -225,7 +237,8 @@ def failure_probability(
         # Where the tail underflows isf returns nan; those samples carry weight 0 anyway.
         rad = np.where(np.isfinite(rad), np.maximum(rad, kappa * rho), kappa * rho)
         z += ((rad[:, None] * u) - z @ vt.T) @ vt
-        ev = np.asarray(norms(np.ascontiguousarray(z * s)), dtype=float)
+        delta = z * s if fac is None else (z @ fac.T) * s
+        ev = np.asarray(norms(np.ascontiguousarray(delta)), dtype=float)
         if ev.shape != (m,):
             raise AllocatorError(f"importance sampling: norms returned shape {ev.shape}; allowed: ({m},)")
         failed = ev > r
@@ -289,8 +302,9 @@ def simulate(
         ``"nonlinear"`` (the compiled exact chain) or ``"first-order"`` (``‖J δ‖``,
         whose exact value is the generalized chi-square probability).
     distribution
-        ``"normal"``, or ``"model"`` when the model's errors are independent and normal:
-        the proposal relies on the Gaussian's rotational symmetry.
+        ``"normal"``, or ``"model"`` when the model's errors are normal: the proposal
+        relies on the Gaussian's rotational symmetry. Correlations in the model file
+        (``[[correlations]]``) are kept either way.
 
     Returns
     -------
@@ -306,10 +320,7 @@ def simulate(
     start = time.perf_counter()
     assignment = resolve_grades(machine, grades)
     model = error_model(machine, station)
-    if transform_for(machine, assignment, model.parameters, distribution) is not None:
-        raise AllocatorError(f"importance sampling: {machine.name!r} has correlated or non-normal errors "
-                             "([[correlations]] or a component's distribution in the model file); allowed: "
-                             "independent normal errors (use --method mc)")
+    factor = normal_factor(machine, assignment, model.parameters, distribution)
     sc = scales(machine, assignment, "normal")
     s = np.array([sc[p] for p in model.parameters])
     jac = model.jacobian(pose)
@@ -324,13 +335,39 @@ def simulate(
         def norms(delta: np.ndarray) -> np.ndarray:
             return np.linalg.norm(delta @ jac.T, axis=1)
 
-    est = failure_probability(norms, jac, s, radius, samples=samples, seed=seed, margin=margin)
-    est.p_fail_first_order = float(1.0 - ball_probability((jac * s * s) @ jac.T, float(radius)))
+    est = failure_probability(norms, jac, s, radius, samples=samples, seed=seed, margin=margin, factor=factor)
+    if factor is None:
+        cov = (jac * s * s) @ jac.T
+    else:
+        a = (jac * s) @ factor
+        cov = a @ a.T
+    est.p_fail_first_order = float(1.0 - ball_probability(cov, float(radius)))
+    est.correlated = factor is not None
     est.station = model.station.name
     est.pose = {k: float(v) for k, v in pose.items()}
     est.chain = chain
     est.elapsed_s = time.perf_counter() - start
     return est
+
+
+def normal_factor(machine: Machine, grades, parameters, distribution: str = "model") -> np.ndarray | None:
+    """``F`` with ``F Fᵀ`` the correlation matrix of ``parameters``, or None when they are independent.
+
+    Raises
+    ------
+    AllocatorError
+        When some of them are not normal under ``distribution``: the proposal relies on
+        the Gaussian's rotational symmetry.
+    """
+    tr = transform_for(machine, grades, parameters, distribution)
+    if tr is None:
+        return None
+    shaped = sorted({sh for sh in tr.shapes if sh != "normal"})
+    if shaped:
+        raise AllocatorError(f"importance sampling: {machine.name!r} has non-normal errors (distribution = "
+                             f"{', '.join(map(repr, shaped))} for a component in the model file); allowed: normal "
+                             "errors, independent or correlated (use --method mc)")
+    return tr.factor
 
 
 def radius_for_failure(cov: np.ndarray, p_fail: float) -> float:
