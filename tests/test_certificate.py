@@ -24,6 +24,7 @@ from allocator.errors import AllocatorError
 from allocator.allocation import design
 from allocator.analysis import designs
 from allocator.cli import main
+from allocator.model.correlations import correlation_factor, machine_correlation
 from allocator.model.tolerances import variances
 from allocator.prob import ball_probability
 from allocator.synthesis import certificate as cert_mod
@@ -143,6 +144,22 @@ def machines(shoe_last, vmc) -> dict[str, allocator.Machine]:
             "two_axis": from_text(two_axis_text())}
 
 
+def with_correlation(name: str, machine: allocator.Machine, rho: float = 0.8) -> allocator.Machine:
+    """The machine with every parameter of its largest component correlated pairwise by ``rho``."""
+    from allocator.model import builtin_models
+
+    data = tomllib.loads(builtin_models()[name].read_text(encoding="utf-8") if name in builtin_models()
+                         else two_axis_text())
+    comp = max(machine.components, key=lambda c: len(machine.components[c].parameters))
+    data["correlations"] = [{"components": [comp], "coefficient": rho}]
+    return allocator.machine_from_dict(data, source="<test>")
+
+
+@pytest.fixture(scope="module")
+def correlated(machines) -> dict[str, allocator.Machine]:
+    return {name: with_correlation(name, m) for name, m in machines.items()}
+
+
 def random_grades(machine: allocator.Machine, rng: np.random.Generator) -> dict[str, int]:
     return {c: int(rng.choice(comp.grade_values)) for c, comp in machine.components.items()}
 
@@ -165,9 +182,11 @@ def radius_for(machine: allocator.Machine, grades, p: float = 0.7) -> float:
     return best[0]
 
 
+@pytest.mark.parametrize("with_corr", [False, True], ids=["independent", "correlated"])
 @pytest.mark.parametrize("name", ["shoe_last", "vmc_3axis", "five_axis", "two_axis"])
-def test_interval_enclosure_and_box_bound_hold_at_random_poses(machines, name: str) -> None:
-    machine = machines[name]
+def test_interval_enclosure_and_box_bound_hold_at_random_poses(machines, correlated, name: str,
+                                                                with_corr: bool) -> None:
+    machine = (correlated if with_corr else machines)[name]
     rng = np.random.default_rng(11)
     for station in machine.stations[:2]:
         model = allocator.error_model(machine, station.name)
@@ -175,16 +194,22 @@ def test_interval_enclosure_and_box_bound_hold_at_random_poses(machines, name: s
         radius = radius_for(machine, grades)
         v = variances(machine, grades)
         var = np.array([v[p] for p in model.parameters])
+        corr = machine_correlation(machine, model.parameters)
+        factor = correlation_factor(machine, model.parameters)
+        assert (corr is not None) == with_corr
+        sigma = np.sqrt(var)
         for scale in (1.0, 0.1):
             lo, hi = random_boxes(machine, rng, 24, scale)
             sb = cert_mod._station_bounds(model)
             j_lo, j_hi = sb.f_jac(lo, hi)
-            res = cert_mod.box_lower_bounds(model, var, lo, hi, radius)
+            res = cert_mod.box_lower_bounds(model, var, lo, hi, radius, factor)
             inside = lo[:, None, :] + rng.uniform(0, 1, (len(lo), 40, lo.shape[1])) * (hi - lo)[:, None, :]
             jac = model.jacobians(inside.reshape(-1, lo.shape[1])).reshape(len(lo), 40, 3, -1)
             flat = np.swapaxes(jac, -1, -2).reshape(len(lo), 40, -1)       # CasADi's column-major order
             assert np.all(flat >= j_lo[:, None, :]) and np.all(flat <= j_hi[:, None, :])
-            cov = (jac * var) @ np.swapaxes(jac, -1, -2)
+            # The covariance written out here: J D C D Jᵀ, or J D Jᵀ without correlations.
+            scaled = jac * sigma
+            cov = scaled @ (np.eye(var.size) if corr is None else corr) @ np.swapaxes(scaled, -1, -2)
             p_in = np.asarray(ball_probability(cov.reshape(-1, 3, 3), radius)).reshape(len(lo), 40)
             assert np.all(res["lower"][:, None] <= p_in + 1e-12)
             assert np.all(res["lower"] <= res["p_centre"] + 1e-15)
@@ -193,9 +218,23 @@ def test_interval_enclosure_and_box_bound_hold_at_random_poses(machines, name: s
         span = machine.bounds_internal()[:, 1] - machine.bounds_internal()[:, 0]
         losses = []
         for eps in (1e-2, 1e-3, 1e-4):
-            r = cert_mod.box_lower_bounds(model, var, (q - eps * span)[None], (q + eps * span)[None], radius)
+            r = cert_mod.box_lower_bounds(model, var, (q - eps * span)[None], (q + eps * span)[None], radius, factor)
             losses.append(float(r["p_centre"][0] - r["lower"][0]))
         assert losses[2] <= losses[0] and losses[2] < 2e-3
+
+
+def test_interval_product_encloses_every_product() -> None:
+    rng = np.random.default_rng(3)
+    mat = rng.standard_normal((7, 5)) * rng.uniform(1e-3, 1e3, (7, 1))
+    lo = rng.standard_normal((50, 3, 7))
+    hi = lo + rng.uniform(0.0, 1.0, lo.shape) * rng.choice([0.0, 1e-12, 1.0], lo.shape)
+    p_lo, p_hi = cert_mod._times(lo, hi, mat)
+    for corner in (lo, hi, 0.5 * (lo + hi), lo + rng.uniform(0, 1, lo.shape) * (hi - lo)):
+        exact_rows = np.einsum("nik,kj->nij", corner.astype(np.longdouble), mat.astype(np.longdouble))
+        assert np.all(p_lo <= exact_rows) and np.all(exact_rows <= p_hi)
+    # Degenerate intervals stay tight: the width is rounding only.
+    q_lo, q_hi = cert_mod._times(lo, lo, mat)
+    assert np.all(q_hi - q_lo <= 1e-12 * (np.abs(lo) @ np.abs(mat)) + 1e-300)
 
 
 def check_poses(machine: allocator.Machine) -> np.ndarray:
@@ -288,6 +327,20 @@ def test_allocate_certify_grows_the_poses_until_certified(dip: allocator.Machine
         design.allocate(dip, certify=True, poses=[{"c": 0.0}], **common)
 
 
+def test_allocate_certify_on_a_correlated_machine_meets_the_dense_oracle() -> None:
+    data = tomllib.loads(dip_model_text())
+    data["correlations"] = [{"parameters": ["bed-plate.pos.ex", "bed-plate.pos.az"], "coefficient": 0.7}]
+    machine = allocator.machine_from_dict(data, source="<test>")
+    radius, target = 0.02, 0.9
+    sure = design.allocate(machine, certify=True, target=target, radius=radius, mc_samples=0,
+                           with_relaxation=False, grid=DIP_GRID)
+    assert sure.certificate is not None and sure.certificate.certified
+    dense = np.linspace(0.0, 2 * np.pi, 20001)[:, None]
+    feasible = [g for g in machine.components["plate"].grade_values
+                if exact.probabilities_on_poses(machine, {"plate": g}, "tip", dense, radius).min() >= target]
+    assert sure.grades == {"plate": max(feasible)}
+
+
 def test_cli_certify_matches_library_and_rejects_bad_input(capsys, vmc) -> None:
     assert main(["certify", "vmc_3axis", "--scheme", "standard", "--target", "0.5", "--gap", "1e-3", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
@@ -302,12 +355,36 @@ def test_cli_certify_matches_library_and_rejects_bad_input(capsys, vmc) -> None:
         assert len(err) == 1 and err[0].startswith("allocator: error:")
 
 
-def test_certify_refuses_correlated_parameters_in_one_line(tmp_path) -> None:
-    from allocator.model import builtin_models
+@pytest.mark.parametrize("name,gap,budget", [("vmc_3axis", 1e-3, 20_000), ("two_axis", 1e-3, 60_000),
+                                             ("five_axis", 1e-3, 1_500)])
+def test_correlated_certificate_against_dense_check_set(machines, correlated, name: str, gap: float,
+                                                        budget: int) -> None:
+    machine, plain = correlated[name], machines[name]
+    rng = np.random.default_rng(5)
+    grades = random_grades(machine, rng)
+    radius = radius_for(machine, grades)
+    c = allocator.certify(machine, grades, radius=radius, target=0.0, gap=gap, max_boxes=budget)
+    poses = check_poses(machine)
+    stations = [s.name for s in machine.stations]
+    grid_min = min(exact.probabilities_on_poses(machine, grades, s, poses, radius).min() for s in stations)
+    plain_min = min(exact.probabilities_on_poses(plain, grades, s, poses, radius).min() for s in stations)
+    assert c.lower_bound <= grid_min + 1e-12
+    assert c.worst_probability == pytest.approx(
+        exact.probability(machine, grades, station=c.worst_station, pose=c.worst_pose, radius=radius), abs=1e-12)
+    if name == "five_axis":
+        assert c.certified and c.boxes >= budget
+    else:
+        assert c.status == "certified" and c.gap <= gap and grid_min <= c.lower_bound + gap
+        # The correlation moves the minimum by more than the gap: a certificate of the
+        # independent model would fail the checks above.
+        assert abs(plain_min - grid_min) > 5 * gap, (plain_min, grid_min)
 
-    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
-    path = tmp_path / "vmc_corr.toml"
-    path.write_text(text + '\n[[correlations]]\ncomponents = ["x axis", "y axis"]\ncoefficient = 0.5\n',
-                    encoding="utf-8")
-    with pytest.raises(AllocatorError, match="correlated parameters"):
-        allocator.certify(allocator.load_model(path), "standard", radius=0.05, target=0.5)
+
+def test_correlated_certificate_refutes_where_the_correlated_minimum_is_below(correlated) -> None:
+    machine = correlated["vmc_3axis"]
+    radius = radius_for(machine, "standard")
+    crit = allocator.critical_pose(machine, "standard", radius=radius)
+    c = allocator.certify(machine, "standard", radius=radius, target=crit.probability + 0.01)
+    assert c.status == "refuted" and c.worst_probability <= crit.probability + 1e-12
+    ok = allocator.certify(machine, "standard", radius=radius, target=crit.probability - 0.05, stop_at_target=True)
+    assert ok.certified and crit.probability - 0.05 <= ok.lower_bound <= crit.probability + 1e-12

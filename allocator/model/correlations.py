@@ -160,6 +160,20 @@ def machine_correlation(machine: "Machine", parameters: Sequence[str]) -> np.nda
     return c
 
 
+def correlation_factor(machine: "Machine", parameters: Sequence[str]) -> np.ndarray | None:
+    """``F`` with ``F Fᵀ = C`` for ``parameters`` (``V √Λ`` of the eigen-decomposition), or None when ``C = I``.
+
+    With it correlated standard normals are ``F z``, ``z ~ N(0, I)``: the form the Monte
+    Carlo draws, importance sampling and the workspace certificate take. The loader has
+    checked ``C ⪰ 0``; eigenvalues rounded below zero are clipped.
+    """
+    c = machine_correlation(machine, parameters)
+    if c is None:
+        return None
+    lam, vec = np.linalg.eigh(c)
+    return vec * np.sqrt(np.clip(lam, 0.0, None))
+
+
 def clusters_of(machine: "Machine", parameters: Sequence[str]) -> list[tuple[str, ...]]:
     """Sets of ``parameters`` joined by non-zero correlations (singletons left out)."""
     c = machine_correlation(machine, parameters)

@@ -40,8 +40,11 @@ variable that contributes most to ``W``, and stops when the smallest bound is wi
 (certified), when a centre falls below the target (the worst pose, refined locally), or
 at ``max_boxes``.
 
-The bound concerns the first-order model ``e = J(q) δ`` with independent Gaussian
-parameters, as the exact probability does; the nonlinear chain is checked by Monte Carlo.
+The bound concerns the first-order model ``e = J(q) δ`` with Gaussian parameters, as the
+exact probability does; the nonlinear chain is checked by Monte Carlo. Correlated
+parameters (``[[correlations]]``, ``δ = diag(σ) F z`` with ``F Fᵀ = C``) are the same
+problem for the Jacobian ``J(q) diag(σ) F`` with unit variances: its enclosures are
+interval products of those of ``J``, and every bound above holds unchanged.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ import numpy as np
 from allocator import _lazy_function
 from allocator.errors import AllocatorError
 from allocator.kinematics.errormodel import ErrorModel, error_model
-from allocator.model.correlations import machine_correlation
+from allocator.model.correlations import correlation_factor
 from allocator.model.machine import Machine, Station
 from allocator.model.tolerances import resolve_grades, variances
 from allocator.prob import ball_probability
@@ -232,8 +235,37 @@ def _abs_sym(a: np.ndarray) -> np.ndarray:
     return np.einsum("...ik,...k,...jk->...ij", vec, np.abs(lam), vec)
 
 
+def _times(lo: np.ndarray, hi: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Enclosure of ``X @ mat`` for every ``X`` in ``[lo, hi]`` (midpoint-radius form).
+
+    The rounding of the two products is below ``γ (|mid| + rad) @ |mat|`` with ``γ`` of
+    the order of ``n ε`` (Higham's ``γ_n``); twice that is added on either side.
+    """
+    mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    absm = np.abs(mat)
+    gamma = 2.0 * (mat.shape[0] + 3) * np.finfo(float).eps
+    centre, width = mid @ mat, rad @ absm
+    slack = width + gamma * ((np.abs(mid) + rad) @ absm)
+    return _down(centre - slack), _up(centre + slack)
+
+
+def _whitened(var: np.ndarray, factor: np.ndarray | None) -> np.ndarray | None:
+    """``L = diag(σ) F`` with ``L Lᵀ`` the parameters' covariance, or None when they are independent."""
+    return None if factor is None else np.sqrt(var)[:, None] * np.asarray(factor, float)
+
+
+def _covariances(jac: np.ndarray, var: np.ndarray, factor: np.ndarray | None) -> np.ndarray:
+    """``J diag(σ²) Jᵀ``, or ``J L Lᵀ Jᵀ`` with correlations, for one Jacobian or a stack."""
+    mat = _whitened(var, factor)
+    if mat is None:
+        return (jac * var) @ np.swapaxes(jac, -1, -2)
+    a = jac @ mat
+    return a @ np.swapaxes(a, -1, -2)
+
+
 def box_lower_bounds(
     model: ErrorModel, var: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float,
+    factor: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Rigorous lower bounds of the exact first-order P on boxes of joint space (internal units).
 
@@ -255,6 +287,12 @@ def box_lower_bounds(
         The station's error model.
     var
         Parameter variances ``σ²`` in the model's parameter order.
+    factor
+        ``F`` (n_par, m) with ``F Fᵀ`` the parameters' correlation matrix; None for
+        independent parameters. With ``L = diag(σ) F`` the error is ``J(q) L z`` with
+        ``z`` standard normal, so every bound below applies to ``J L`` with unit
+        variances; the enclosures of ``J L`` and its derivatives come from those of ``J``
+        by interval matrix products.
     lo, hi
         Box corners, ``(N, n_var)``, internal units (mm, rad).
     radius
@@ -268,24 +306,29 @@ def box_lower_bounds(
     """
     sb = _station_bounds(model)
     lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
-    n, d, m = len(lo), sb.n_var, sb.n_par
+    n, d, n_par = len(lo), sb.n_var, sb.n_par
     centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     jc = model.jacobians(centre)
+    white = _whitened(np.asarray(var, float), factor)
+    if white is not None:
+        jc, var = jc @ white, np.ones(white.shape[1])
+    m = var.size
     cov = (jc * var) @ np.swapaxes(jc, -1, -2)
     p_c = np.asarray(ball_probability(cov, radius), float)
     eye = np.eye(3)
 
-    def shaped(a: np.ndarray, *lead: int) -> np.ndarray:
+    def shaped(pair: tuple[np.ndarray, np.ndarray], *lead: int) -> tuple[np.ndarray, np.ndarray]:
         # CasADi flattens column-major: (…, parameter, row) → (…, row, parameter).
-        return np.swapaxes(a.reshape(n, *lead, m, 3), -1, -2)
+        a_lo, a_hi = (np.swapaxes(a.reshape(n, *lead, n_par, 3), -1, -2) for a in pair)
+        return (a_lo, a_hi) if white is None else _times(a_lo, a_hi, white)
 
-    j_lo, j_hi = (shaped(a) for a in sb.f_jac(lo, hi))
+    j_lo, j_hi = shaped(sb.f_jac(lo, hi))
     sup_j = np.maximum(np.abs(j_lo), np.abs(j_hi))
     w_hull = np.maximum(np.maximum(j_hi - jc, jc - j_lo), 0.0)
-    g_lo, g_hi = (shaped(a, d) for a in sb.f_djac(lo, hi))               # (N, d, 3, m)
+    g_lo, g_hi = shaped(sb.f_djac(lo, hi), d)                            # (N, d, 3, m)
     sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
     w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
-    h_lo, h_hi = (shaped(a, d, d) for a in sb.f_d2jac(lo, hi))          # (N, l, k, 3, m)
+    h_lo, h_hi = shaped(sb.f_d2jac(lo, hi), d, d)                       # (N, l, k, 3, m)
     sup_h = np.maximum(np.abs(h_lo), np.abs(h_hi))
     hh = (half[:, :, None] * half[:, None, :]).reshape(n, d * d)
     w2 = np.einsum("npim,np->nim", sup_h.reshape(n, d * d, 3, m), hh, optimize=True) * (1 + 1e-12)
@@ -308,7 +351,7 @@ def box_lower_bounds(
         lower1[moving] = got
 
     # Bound 2: second-order Taylor in the Loewner order.
-    g_c_lo, g_c_hi = (shaped(a, d) for a in sb.f_djac(centre, centre))
+    g_c_lo, g_c_hi = shaped(sb.f_djac(centre, centre), d)
     g_c = 0.5 * (g_c_lo + g_c_hi)
     a_k = (g_c * var) @ np.swapaxes(jc, -1, -2)[:, None]
     a_k = a_k + np.swapaxes(a_k, -1, -2)
@@ -420,13 +463,14 @@ def _check_options(target: float, gap: float, max_boxes: int) -> None:
         raise AllocatorError(f"certify: max_boxes = {max_boxes!r}; allowed: a positive integer")
 
 
-def _refine(model: ErrorModel, var: np.ndarray, q0: np.ndarray, bounds: np.ndarray, radius: float):
+def _refine(model: ErrorModel, var: np.ndarray, factor: np.ndarray | None, q0: np.ndarray, bounds: np.ndarray,
+            radius: float):
     """Local descent of the exact P from a refuting centre (bounded L-BFGS-B); never worse than ``q0``."""
     scale = np.maximum(bounds[:, 1] - bounds[:, 0], 1e-9)
 
     def p_at(u: np.ndarray) -> float:
         jac = model.jacobian(np.clip(bounds[:, 0] + u * scale, bounds[:, 0], bounds[:, 1]))
-        return float(ball_probability((jac * var) @ jac.T, radius))
+        return float(ball_probability(_covariances(jac, var, factor), radius))
 
     res = minimize(p_at, (q0 - bounds[:, 0]) / scale, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(scale),
                    options={"maxiter": 40})
@@ -483,12 +527,8 @@ def certify(
         raise AllocatorError("certify: stations = []; allowed: at least one station")
     bounds = machine.bounds_internal()
     models = [error_model(machine, st) for st in chosen]
-    used = sorted({p for m in models for p in m.parameters})
-    if machine_correlation(machine, used) is not None:
-        # The box bounds take Σ = J diag(σ²) Jᵀ; a correlated Σ needs another Loewner bound.
-        raise AllocatorError(f"certify: {machine.name!r} has correlated parameters ([[correlations]]); allowed: "
-                             "independent parameters (check the worst pose with allocator simulate instead)")
     var = [np.array([var_all[p] for p in m.parameters]) for m in models]
+    factors = [correlation_factor(machine, m.parameters) for m in models]
     heap: list = []
     counter = 0
     boxes = [0] * len(models)
@@ -496,7 +536,7 @@ def certify(
 
     def push(k: int, lo: np.ndarray, hi: np.ndarray) -> None:
         nonlocal counter
-        res = box_lower_bounds(models[k], var[k], lo, hi, radius)
+        res = box_lower_bounds(models[k], var[k], lo, hi, radius, factors[k])
         boxes[k] += len(lo)
         i = int(np.argmin(res["p_centre"]))
         if res["p_centre"][i] < worst[k][0]:
@@ -513,11 +553,11 @@ def certify(
     seeds, _ = _grid(machine)
     for k in range(len(models)):
         jac = models[k].jacobians(seeds)
-        p_seed = np.asarray(ball_probability((jac * var[k]) @ np.swapaxes(jac, -1, -2), radius), float)
+        p_seed = np.asarray(ball_probability(_covariances(jac, var[k], factors[k]), radius), float)
         i = int(np.argmin(p_seed))
         worst[k] = (float(p_seed[i]), seeds[i].copy())
         for j in np.argsort(p_seed)[:3]:
-            q, p = _refine(models[k], var[k], seeds[j], bounds, radius)
+            q, p = _refine(models[k], var[k], factors[k], seeds[j], bounds, radius)
             if p < worst[k][0]:
                 worst[k] = (p, q)
         push(k, bounds[:, 0][None, :].copy(), bounds[:, 1][None, :].copy())
@@ -558,7 +598,7 @@ def certify(
         per_lower[e[2]] = min(per_lower[e[2]], e[0])
     if status == "refuted":
         k = int(np.argmin([w[0] for w in worst]))
-        q, p = _refine(models[k], var[k], worst[k][1], bounds, radius)
+        q, p = _refine(models[k], var[k], factors[k], worst[k][1], bounds, radius)
         if p < worst[k][0]:
             worst[k] = (p, q)
     lower = float(min(per_lower))

@@ -39,7 +39,7 @@ from allocator.model.machine import Machine, Station
 from allocator.prob import wilson_interval
 from allocator.model.tolerances import resolve_grades, scales, variances
 from allocator.kinematics.errormodel import error_model
-from allocator.model.correlations import machine_correlation
+from allocator.model.correlations import correlation_factor
 from allocator.model.distributions import SHAPES, from_standard_normal
 from allocator.synthesis.checks import check_samples, check_seed
 
@@ -139,17 +139,13 @@ def transform_for(machine: Machine, grades, parameters, distribution: str = "mod
         shapes = tuple(machine.components[owner[p]].distribution for p in parameters)
     else:
         shapes = (distribution,) * len(parameters)
-    corr = machine_correlation(machine, parameters)
-    if corr is None and all(sh == "normal" for sh in shapes):
+    factor = correlation_factor(machine, parameters)
+    if factor is None and all(sh == "normal" for sh in shapes):
         return None
-    if corr is None and distribution == "uniform":
+    if factor is None and distribution == "uniform":
         return None  # the kernel's own uniform draws over the band
     # σ is the grade's (t/6) for every model shape; the forced uniform keeps its band.
     var = variances(machine, assignment, "uniform" if distribution == "uniform" else "normal")
-    factor = None
-    if corr is not None:
-        lam, vec = np.linalg.eigh(corr)
-        factor = vec * np.sqrt(np.clip(lam, 0.0, None))
     return Transform(np.sqrt(np.array([var[p] for p in parameters])), shapes, factor)
 
 
