@@ -38,6 +38,20 @@ BOUNDS: dict[str, tuple[float, float, bool, str]] = {
 probabilities are computed to about 1e-10, so a tighter target cannot be told from 1."""
 
 
+def in_bounds(option: str, value: float) -> bool:
+    """Whether ``value`` lies within ``BOUNDS[option]`` (NaN does not)."""
+    low, high, open_low, _ = BOUNDS[option]
+    return ((low < value) if open_low else (low <= value)) and value <= high
+
+
+def bounds_text(option: str, integer: bool = False) -> str:
+    """``"> 0 and <= 1e+07"``: the range of ``BOUNDS[option]`` as the messages write it."""
+    low, high, open_low, _ = BOUNDS[option]
+    # Ten digits, not %g: the target's bound 1 − 1e-9 had read "<= 1", and 1 is refused.
+    show = (lambda v: f"{int(v)}") if integer else (lambda v: f"{v:.10g}")
+    return f"{'>' if open_low else '>='} {show(low)} and <= {show(high)}"
+
+
 class CliError(AllocatorError):
     """A command line that cannot be parsed: one line, exit code 2."""
 
@@ -104,11 +118,9 @@ class Parser(argparse.ArgumentParser):
         if action.choices is not None and not isinstance(action, argparse._SubParsersAction):
             return ", ".join(map(str, action.choices))
         if action.type in (int, float) and name in BOUNDS:
-            low, high, open_low, what = BOUNDS[name]
+            what = BOUNDS[name][3]
             kind = "an integer" if action.type is int else "a number"
-            # Ten digits, not %g: the target's bound 1 − 1e-9 had read "<= 1", and 1 is refused.
-            show = (lambda v: f"{int(v)}") if action.type is int else (lambda v: f"{v:.10g}")
-            return f"{what}, {kind} {'>' if open_low else '>='} {show(low)} and <= {show(high)}" + (
+            return f"{what}, {kind} {bounds_text(name, action.type is int)}" + (
                 " (e.g. 1000000, 1_000_000 or 1e6; e-notation up to 2^53)" if action.type is int else "")
         if action.type is int:
             return f"an integer within ±{MAX_INT:g} (e.g. 1000000, 1_000_000 or 1e6; e-notation up to 2^53)"
@@ -117,9 +129,12 @@ class Parser(argparse.ArgumentParser):
         return _help_clause(action)
 
     def _check_bounds(self, action: argparse.Action, name: str, text: str, value: float) -> None:
-        low, high, open_low, _ = BOUNDS.get(name, (-MAX_INT if action.type is int else -MAX_FLOAT,
-                                                   MAX_INT if action.type is int else MAX_FLOAT, False, ""))
-        if value < low or value > high or (open_low and value == low):
+        if name in BOUNDS:
+            ok = in_bounds(name, value)
+        else:
+            limit = MAX_INT if action.type is int else MAX_FLOAT
+            ok = -limit <= value <= limit
+        if not ok:
             raise argparse.ArgumentError(action, f"found {text.strip()}; allowed: {self._allowed(action)}")
 
     def _check_value(self, action: argparse.Action, value: Any) -> None:

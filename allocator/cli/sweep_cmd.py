@@ -33,18 +33,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _radii(text: str) -> list[float]:
     from ..errors import AllocatorError
-    from .parser import BOUNDS
+    from .parser import bounds_text, in_bounds, parse_float
 
-    low, high, open_low = BOUNDS["--radius"][:3]
-    allowed = (f"allowed: a comma-separated list of lengths in mm, each {'>' if open_low else '>='} {low:.10g} and "
-               f"<= {high:.10g} (as --radius)")
-    try:
-        values = [float(r) for r in text.split(",") if r.strip()]
-    except ValueError:
-        raise AllocatorError(f"--radii: found {text!r}; {allowed}") from None
-    for r in values:
-        if not ((low < r) if open_low else (low <= r)) or not r <= high:  # NaN fails too
+    allowed = f"allowed: a comma-separated list of lengths in mm, each {bounds_text('--radius')} (as --radius)"
+    values = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        try:
+            r = parse_float(item)
+        except ValueError:
+            raise AllocatorError(f"--radii: found {item}; {allowed}") from None
+        if not in_bounds("--radius", r):
             raise AllocatorError(f"--radii: found {r:g}; {allowed}")
+        values.append(r)
     if not values:
         raise AllocatorError(f"--radii: found {text!r}; {allowed}")
     return values
