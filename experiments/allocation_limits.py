@@ -33,11 +33,15 @@ Measurements on the scaling benchmark's instances (``bench_allocation_scale.py``
 * ``outer``: outer approximation on the 40 × 24 instance of seed 0: the MILP over the
   root's rows, solved again after each optimum's own tangent rows are added; each MILP
   bound is valid, set against the branch and bound's (``long_run``).
+* ``time_to_proof``: every 40 × 24 seed with the benchmark's search and a long limit
+  (240 s): how far the benchmark's 10 s is from a proof where one comes, and the gaps
+  where none does.
 
 Usage::
 
     python experiments/allocation_limits.py [--long-limit 60] [--out experiments/results/allocation_limits.json]
     python experiments/allocation_limits.py --only targets,outer   # update those in the record
+    python experiments/allocation_limits.py --only time_to_proof   # about 40 min
 """
 
 from __future__ import annotations
@@ -291,6 +295,23 @@ def measure_outer(seed: int = 0, limit: float = 45.0) -> dict[str, Any]:
             "milps": len(bounds), "passed": passed}
 
 
+def measure_time_to_proof(seeds: int = 10, limit: float = 240.0) -> dict[str, Any]:
+    """Every 40 x 24 seed with the benchmark's search (``auto``, one process) and a long time
+    limit: which are proven and when, and the gap of the others at the end."""
+    load_before = [round(x, 2) for x in os.getloadavg()]
+    rows = []
+    for seed in range(seeds):
+        problem = scaling_instance(seed, 40, 24)
+        start = time.perf_counter()
+        res = solve(problem, time_limit=limit)
+        rows.append({"seed": seed, "target": problem.target, "seconds": time.perf_counter() - start,
+                     "optimal": res.optimal, "gap": res.gap, "cost": res.cost, "lower_bound": res.lower_bound,
+                     "boxes": res.nodes})
+        print("time_to_proof", rows[-1], flush=True)
+    return {"instances": "40 components x 24 constraints", "time_limit_s": limit, "load_before": load_before,
+            "load_after": [round(x, 2) for x in os.getloadavg()], "rows": rows}
+
+
 def measure_convexity(targets: tuple[float, ...] = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99), pairs: int = 200,
                       seed: int = 0) -> dict[str, Any]:
     from scipy.optimize import brentq
@@ -424,6 +445,8 @@ def readme_block(record: dict[str, Any]) -> str:
         text += _targets_text(record["targets"])
     if "outer" in record:
         text += _outer_text(record["outer"], long, record.get("targets"))
+    if "time_to_proof" in record:
+        text += _time_to_proof_text(record["time_to_proof"], record.get("targets"))
     return "\n".join(textwrap.wrap(text, width=90)) + "\n"
 
 
@@ -496,8 +519,28 @@ def _outer_text(oa: dict[str, Any], long: dict[str, Any], targets: dict[str, Any
     )
 
 
+def _time_to_proof_text(tp: dict[str, Any], targets: dict[str, Any] | None) -> str:
+    """The README's sentences on how long a proof of 40 x 24 takes (``measure_time_to_proof``)."""
+    rows, limit = tp["rows"], tp["time_limit_s"]
+    bench = (targets or {}).get("time_limit_s", 10.0)
+    done = sorted((row for row in rows if row["optimal"]), key=lambda row: row["seconds"])
+    rest = [row for row in rows if not row["optimal"]]
+    text = f" Given {limit:g} s instead of {bench:g} s, "
+    if not done:
+        text += f"no seed of 40 × 24 is proven; the gaps end at {_span([r['gap'] for r in rows])}."
+        return text
+    each = ", ".join(f"seed {r['seed']} (p = {r['target']:.2f}) in {r['seconds']:.0f} s" for r in done)
+    text += (f"{len(done)} of {len(rows)} seeds of 40 × 24 are proven: {each}; even the quickest needs "
+             f"{done[0]['seconds'] / bench:.0f} times the benchmark's limit.")
+    if rest:
+        text += (f" The other {len(rest)} end {_span([r['gap'] for r in rest])} from a proof, so the median time "
+                 f"to a proof is beyond {limit:g} s." if 2 * len(done) <= len(rows) else
+                 f" The other {len(rest)} end {_span([r['gap'] for r in rest])} from a proof.")
+    return text
+
+
 _MEASUREMENTS = {"incumbent": measure_incumbent, "disjunction": measure_disjunction, "convexity": measure_convexity,
-                 "targets": measure_targets, "outer": measure_outer}
+                 "targets": measure_targets, "outer": measure_outer, "time_to_proof": measure_time_to_proof}
 """The measurements ``--only`` can run again (the others need the whole run)."""
 
 
@@ -535,7 +578,7 @@ def main(argv: list[str] | None = None) -> int:
     print("mixing", {k: v for k, v in record["mixing"].items() if k != "mixes"}, flush=True)
     record["rounds"] = measure_rounds()
     print("rounds", record["rounds"], flush=True)
-    for name in ("incumbent", "disjunction", "convexity", "targets", "outer"):
+    for name in ("incumbent", "disjunction", "convexity", "targets", "outer", "time_to_proof"):
         record[name] = _MEASUREMENTS[name]()
         print(name, record[name], flush=True)
     record["load_after"] = [round(x, 2) for x in os.getloadavg()]

@@ -125,3 +125,29 @@ def test_the_limits_sentences_on_targets_and_outer_approximation_follow_their_nu
     for row in none["targets"]["rows"]:
         row["neighbourhood_cost"] = row["cost"]
     assert "find no cheaper passing assignment." in " ".join(limits.readme_block(none).split())
+
+
+def test_the_time_to_proof_sentences_follow_their_numbers() -> None:
+    import copy
+    import json
+
+    limits = _experiment("allocation_limits")
+    record = json.loads((ROOT / "experiments" / "results" / "allocation_limits.json").read_text(encoding="utf-8"))
+    tp = record["time_to_proof"]
+    text = " ".join(limits.readme_block(record).split())
+    done = sorted((r for r in tp["rows"] if r["optimal"]), key=lambda r: r["seconds"])
+    assert f"Given {tp['time_limit_s']:g} s instead of" in text
+    if done:
+        assert f"{len(done)} of {len(tp['rows'])} seeds of 40 × 24 are proven" in text
+        assert f"seed {done[0]['seed']} (p = {done[0]['target']:.2f}) in {done[0]['seconds']:.0f} s" in text
+    # The median claim follows the count: with every seed proven it is not made.
+    proven = copy.deepcopy(record)
+    for row in proven["time_to_proof"]["rows"]:
+        row["optimal"], row["gap"] = True, 0.0
+    all_text = " ".join(limits.readme_block(proven).split())
+    assert "beyond" not in all_text.split("Given")[-1]
+    assert f"{len(tp['rows'])} of {len(tp['rows'])} seeds of 40 × 24 are proven" in all_text
+    none = copy.deepcopy(record)
+    for row in none["time_to_proof"]["rows"]:
+        row["optimal"] = False
+    assert "no seed of 40 × 24 is proven" in " ".join(limits.readme_block(none).split())
