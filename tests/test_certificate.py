@@ -223,6 +223,47 @@ def test_interval_enclosure_and_box_bound_hold_at_random_poses(machines, correla
         assert losses[2] <= losses[0] and losses[2] < 2e-3
 
 
+def test_interval_product_of_infinite_or_subnormal_bounds() -> None:
+    mat = np.array([[1.0, 0.0], [2.0, 0.0], [0.0, 3.0]])
+    lo = np.array([[-np.inf, 1.0, 1.0]])
+    hi = np.array([[np.inf, 2.0, 2.0]])
+    p_lo, p_hi = cert_mod._times(lo, hi, mat)
+    # The infinite entry reaches the first column only; the second stays [3, 6].
+    assert p_lo[0, 0] == -np.inf and p_hi[0, 0] == np.inf
+    assert 3.0 - 1e-12 < p_lo[0, 1] <= 3.0 <= 6.0 <= p_hi[0, 1] < 6.0 + 1e-12
+    # Underflowing products: the exact sum (in rationals) lies inside.
+    from fractions import Fraction
+
+    x = np.array([[5.4e-160, 7.6e-160, -4.2e-160]])
+    m = np.array([[7e-164], [-1e-163], [7.8e-163]])
+    q_lo, q_hi = cert_mod._times(x, x, m)
+    exact_sum = sum(Fraction(a) * Fraction(b) for a, b in zip(x[0], m[:, 0]))
+    assert Fraction(q_lo[0, 0]) <= exact_sum <= Fraction(q_hi[0, 0])
+
+
+def test_a_box_whose_enclosure_is_unbounded_gets_the_bound_zero(machines, monkeypatch) -> None:
+    machine = machines["vmc_3axis"]
+    model = allocator.error_model(machine, 1)
+    var = np.array([variances(machine, "standard")[p] for p in model.parameters])
+    lo, hi = random_boxes(machine, np.random.default_rng(2), 4, 0.1)
+    plain = cert_mod.box_lower_bounds(model, var, lo, hi, 0.05)
+    sb = cert_mod._station_bounds(model)
+    real = sb.f_d2jac
+
+    def unbounded_first(a, b):
+        y_lo, y_hi = real(a, b)
+        y_lo, y_hi = y_lo.copy(), y_hi.copy()
+        y_lo[0, 0], y_hi[0, 0] = -np.inf, np.inf   # as a division by an interval holding 0 gives
+        return y_lo, y_hi
+
+    monkeypatch.setattr(sb, "f_d2jac", unbounded_first)
+    for factor in (None, correlation_factor(with_correlation("vmc_3axis", machine), model.parameters)):
+        res = cert_mod.box_lower_bounds(model, var, lo, hi, 0.05, factor)
+        assert res["lower"][0] == 0.0 and np.all(np.isfinite(res["lower"]))
+        if factor is None:
+            assert np.array_equal(res["lower"][1:], plain["lower"][1:])
+
+
 def test_interval_product_encloses_every_product() -> None:
     rng = np.random.default_rng(3)
     mat = rng.standard_normal((7, 5)) * rng.uniform(1e-3, 1e3, (7, 1))
@@ -371,6 +412,7 @@ def test_correlated_certificate_against_dense_check_set(machines, correlated, na
     assert c.lower_bound <= grid_min + 1e-12
     assert c.worst_probability == pytest.approx(
         exact.probability(machine, grades, station=c.worst_station, pose=c.worst_pose, radius=radius), abs=1e-12)
+    assert c.correlated and c.to_dict()["correlated"] is True
     if name == "five_axis":
         assert c.certified and c.boxes >= budget
     else:

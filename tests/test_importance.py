@@ -213,7 +213,7 @@ def test_shaped_model_is_refused_not_ignored(tmp_path) -> None:
     shaped.write_text(text.replace('[components."y axis"]', '[components."y axis"]\ndistribution = "uniform"', 1),
                       encoding="utf-8")
     machine = allocator.load_model(shaped)
-    with pytest.raises(AllocatorError, match="non-normal errors .*'uniform'"):
+    with pytest.raises(AllocatorError, match=r"non-normal errors: distribution of 'y axis' \(uniform\)"):
         importance.simulate(machine, "standard", station=1, pose=pose, samples=1000, distribution="model")
     # "normal" overrides the shape, as in the other methods.
     assert importance.simulate(machine, "standard", station=1, pose=pose, samples=1000,
@@ -309,3 +309,29 @@ def test_cli_method_is_on_a_correlated_model(tmp_path, capsys: pytest.CaptureFix
     cov = exact.covariance(machine, "standard", station=1, pose={"x": 0.0, "y": 0.0, "z": 0.0})
     assert data["is"]["correlated"] is True
     assert data["is"]["p_fail_first_order"] == pytest.approx(1.0 - ball_probability(cov, 0.05), rel=1e-9)
+
+
+def test_a_singular_correlation_samples_only_its_directions(tmp_path) -> None:
+    # ρ = 1 over every parameter: one direction of error. The factor's columns beyond the
+    # first are exactly zero, so the proposal samples one direction, not three.
+    from allocator.model import builtin_models
+    from allocator.model.correlations import correlation_factor
+
+    text = builtin_models()["vmc_3axis"].read_text(encoding="utf-8")
+    path = tmp_path / "rank_one.toml"
+    path.write_text(text + '\n[[correlations]]\nparameters = ["*"]\ncoefficient = 1.0\n', encoding="utf-8")
+    machine = allocator.load_model(path)
+    pose = {"x": 0.0, "y": 0.0, "z": 0.0}
+    model = allocator.error_model(machine, 1)
+    fac = correlation_factor(machine, model.parameters)
+    assert np.count_nonzero(np.abs(fac).sum(axis=0)) == 1
+    assert np.allclose(fac @ fac.T, 1.0)
+    r = _radius_for(machine, "standard", 1, pose, 1e-5)
+    est = importance.simulate(machine, "standard", station=1, pose=pose, radius=r, samples=20_000, seed=1,
+                              chain="first-order")
+    assert est.rank == 1 and est.correlated
+    assert est.p_fail_first_order == pytest.approx(1e-5, rel=1e-3)
+    assert abs(est.p_fail - est.p_fail_first_order) <= Z_CHECK * _se(est)
+    # One direction sampled: the interval is that of a one-dimensional tail (≈ 0.6 % at
+    # 20 000 samples), where the ~1e-8 columns of a rounded factor had tripled it.
+    assert est.relative_half_width < 0.02

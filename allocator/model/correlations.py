@@ -165,13 +165,15 @@ def correlation_factor(machine: "Machine", parameters: Sequence[str]) -> np.ndar
 
     With it correlated standard normals are ``F z``, ``z ~ N(0, I)``: the form the Monte
     Carlo draws, importance sampling and the workspace certificate take. The loader has
-    checked ``C ⪰ 0``; eigenvalues rounded below zero are clipped.
+    checked ``C ⪰ 0``; eigenvalues within rounding of zero (``n ε λ_max``, either sign)
+    are zero, so a singular C (ρ = 1) gives exactly zero columns rather than ~1e-8 ones.
     """
     c = machine_correlation(machine, parameters)
     if c is None:
         return None
     lam, vec = np.linalg.eigh(c)
-    return vec * np.sqrt(np.clip(lam, 0.0, None))
+    lam = np.where(lam <= len(lam) * np.finfo(float).eps * max(float(lam[-1]), 0.0), 0.0, lam)
+    return vec * np.sqrt(lam)
 
 
 def clusters_of(machine: "Machine", parameters: Sequence[str]) -> list[tuple[str, ...]]:

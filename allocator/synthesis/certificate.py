@@ -238,15 +238,25 @@ def _abs_sym(a: np.ndarray) -> np.ndarray:
 def _times(lo: np.ndarray, hi: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Enclosure of ``X @ mat`` for every ``X`` in ``[lo, hi]`` (midpoint-radius form).
 
-    The rounding of the two products is below ``γ (|mid| + rad) @ |mat|`` with ``γ`` of
-    the order of ``n ε`` (Higham's ``γ_n``); twice that is added on either side.
+    The rounding of the midpoint-radius split and of the two products is below
+    ``γ (|mid| + rad) @ |mat|`` with ``γ`` of the order of ``n ε`` (Higham's ``γ_n``);
+    twice that is added on either side, and ``n + 3`` of the smallest subnormal for
+    results that underflow. An infinite bound makes every entry it reaches ``(−∞, ∞)``.
     """
+    infinite = ~(np.isfinite(lo) & np.isfinite(hi))
+    if infinite.any():
+        lo, hi = np.where(infinite, 0.0, lo), np.where(infinite, 0.0, hi)
     mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
     absm = np.abs(mat)
-    gamma = 2.0 * (mat.shape[0] + 3) * np.finfo(float).eps
+    n = mat.shape[0]
+    gamma = 2.0 * (n + 3) * np.finfo(float).eps
     centre, width = mid @ mat, rad @ absm
-    slack = width + gamma * ((np.abs(mid) + rad) @ absm)
-    return _down(centre - slack), _up(centre + slack)
+    slack = width + gamma * ((np.abs(mid) + rad) @ absm) + (n + 3) * np.finfo(float).smallest_subnormal
+    out_lo, out_hi = _down(centre - slack), _up(centre + slack)
+    if infinite.any():
+        reached = (infinite.astype(float) @ (absm > 0).astype(float)) > 0
+        out_lo, out_hi = np.where(reached, -np.inf, out_lo), np.where(reached, np.inf, out_hi)
+    return out_lo, out_hi
 
 
 def _whitened(var: np.ndarray, factor: np.ndarray | None) -> np.ndarray | None:
@@ -287,16 +297,17 @@ def box_lower_bounds(
         The station's error model.
     var
         Parameter variances ``σ²`` in the model's parameter order.
-    factor
-        ``F`` (n_par, m) with ``F Fᵀ`` the parameters' correlation matrix; None for
-        independent parameters. With ``L = diag(σ) F`` the error is ``J(q) L z`` with
-        ``z`` standard normal, so every bound below applies to ``J L`` with unit
-        variances; the enclosures of ``J L`` and its derivatives come from those of ``J``
-        by interval matrix products.
     lo, hi
         Box corners, ``(N, n_var)``, internal units (mm, rad).
     radius
         Limit on e_v, mm.
+    factor
+        ``F`` (n_par, m) with ``F Fᵀ`` the parameters' correlation matrix
+        (:func:`allocator.model.correlations.correlation_factor`); None for independent
+        parameters. With ``L = diag(σ) F`` the error is ``J(q) L z`` with ``z`` standard
+        normal, so every bound here applies to ``J L`` with unit variances; the
+        enclosures of ``J L`` and its derivatives come from those of ``J`` by interval
+        matrix products.
 
     Returns
     -------
@@ -306,10 +317,11 @@ def box_lower_bounds(
     """
     sb = _station_bounds(model)
     lo, hi = np.atleast_2d(lo), np.atleast_2d(hi)
+    var = np.asarray(var, float)
     n, d, n_par = len(lo), sb.n_var, sb.n_par
     centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     jc = model.jacobians(centre)
-    white = _whitened(np.asarray(var, float), factor)
+    white = _whitened(var, factor)
     if white is not None:
         jc, var = jc @ white, np.ones(white.shape[1])
     m = var.size
@@ -329,6 +341,18 @@ def box_lower_bounds(
     sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
     w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
     h_lo, h_hi = shaped(sb.f_d2jac(lo, hi), d, d)                       # (N, l, k, 3, m)
+    # An enclosure that is not finite (a division by an interval holding 0) bounds nothing:
+    # such a box gets the bound 0, and its enclosures are zeroed so the rest stays finite.
+    unbounded = np.zeros(n, dtype=bool)
+    for a in (j_lo, j_hi, g_lo, g_hi, h_lo, h_hi):
+        unbounded |= ~np.isfinite(a).reshape(n, -1).all(axis=1)
+    if unbounded.any():
+        j_lo, j_hi, g_lo, g_hi, h_lo, h_hi = (np.where(unbounded.reshape((n,) + (1,) * (a.ndim - 1)), 0.0, a)
+                                              for a in (j_lo, j_hi, g_lo, g_hi, h_lo, h_hi))
+        sup_j = np.maximum(np.abs(j_lo), np.abs(j_hi))
+        w_hull = np.maximum(np.maximum(j_hi - jc, jc - j_lo), 0.0)
+        sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
+        w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
     sup_h = np.maximum(np.abs(h_lo), np.abs(h_hi))
     hh = (half[:, :, None] * half[:, None, :]).reshape(n, d * d)
     w2 = np.einsum("npim,np->nim", sup_h.reshape(n, d * d, 3, m), hh, optimize=True) * (1 + 1e-12)
@@ -395,12 +419,14 @@ def box_lower_bounds(
         ub2 = ub2 + (1e-12 * np.trace(ub2, axis1=1, axis2=2))[:, None, None] * eye
         lower2 = np.maximum(lower2, np.asarray(ball_probability(ub2, radius), float))
     lower = np.minimum(np.maximum(lower1, lower2), best)
+    lower[unbounded] = 0.0
 
     # Split where the Taylor bound loses most: first-order share plus the second-order row.
     trace_abs = np.trace(abs_a, axis1=-2, axis2=-1)                       # (N, d)
     sec = (sup_h.reshape(n, d, d, 3 * m) * (sup_j * var).reshape(n, 1, 1, 3 * m)).sum(-1)   # (N, l, k)
     score = half * trace_abs + half * (sec * half[:, None, :]).sum(-1)
     split = np.argmax(np.where(np.isfinite(score), score, np.inf), axis=1)
+    split[unbounded] = np.argmax(half[unbounded], axis=1)
     return {"centre": centre, "p_centre": p_c, "lower": lower, "split": split, "s": s}
 
 
@@ -442,6 +468,8 @@ class Certificate:
     grades: dict[str, int]
     seconds: float
     per_station: dict[str, dict] = field(default_factory=dict)
+    correlated: bool = False
+    """Whether ``[[correlations]]`` of the model entered the bound."""
 
     def to_dict(self) -> dict:
         """JSON-ready data keyed by names."""
@@ -451,6 +479,7 @@ class Certificate:
             "worst_probability": self.worst_probability, "boxes": self.boxes, "gap": self.gap,
             "gap_requested": self.gap_requested, "target": self.target, "radius": self.radius,
             "grades": self.grades, "seconds": self.seconds, "per_station": self.per_station,
+            "correlated": self.correlated,
         }
 
 
@@ -616,5 +645,5 @@ def certify(
         worst_station=models[k_worst].station.name, worst_pose=machine.pose_mapping(worst[k_worst][1]),
         worst_probability=up, boxes=sum(boxes), gap=float(up - lower), gap_requested=float(gap),
         target=float(target), radius=radius, grades=dict(assignment), seconds=time.perf_counter() - start,
-        per_station=per_station,
+        per_station=per_station, correlated=any(f is not None for f in factors),
     )

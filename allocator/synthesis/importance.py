@@ -20,7 +20,7 @@ The proposal keeps ``z_⊥`` and ``u`` at their nominal laws and draws ``R`` fro
 ``χ_k`` truncated to ``R > t(u) = (1 − margin) ρ(u)``. The likelihood ratio of that
 proposal is exactly ``w(u) = P(χ²_k > t(u)²)``, whatever the error function, so
 
-    p_fail = E_q[ w(u) · 1{‖f(s ⊙ z)‖ > r} ]
+    p_fail = E_q[ w(u) · 1{‖f(s ⊙ F z)‖ > r} ]
 
 is unbiased for the nonlinear chain ``f`` as long as no failure lies inside the
 truncation radius (``margin`` leaves room for the nonlinearity, which at tolerance
@@ -269,7 +269,8 @@ def failure_probability(
         )
     return ImportanceEstimate(
         p_fail=p_fail, ci_fail=ci, ess=ess, samples=n_tot, failures=fails, seed=int(seed), rank=k,
-        margin=float(margin), min_radius_ratio=closest, radius=r, elapsed_s=time.perf_counter() - start,
+        margin=float(margin), min_radius_ratio=closest, radius=r, correlated=fac is not None,
+        elapsed_s=time.perf_counter() - start,
     )
 
 
@@ -342,7 +343,6 @@ def simulate(
         a = (jac * s) @ factor
         cov = a @ a.T
     est.p_fail_first_order = float(1.0 - ball_probability(cov, float(radius)))
-    est.correlated = factor is not None
     est.station = model.station.name
     est.pose = {k: float(v) for k, v in pose.items()}
     est.chain = chain
@@ -362,11 +362,13 @@ def normal_factor(machine: Machine, grades, parameters, distribution: str = "mod
     tr = transform_for(machine, grades, parameters, distribution)
     if tr is None:
         return None
-    shaped = sorted({sh for sh in tr.shapes if sh != "normal"})
+    owner = machine.governing_component
+    shaped = {owner[p]: sh for p, sh in zip(parameters, tr.shapes) if sh != "normal"}
     if shaped:
-        raise AllocatorError(f"importance sampling: {machine.name!r} has non-normal errors (distribution = "
-                             f"{', '.join(map(repr, shaped))} for a component in the model file); allowed: normal "
-                             "errors, independent or correlated (use --method mc)")
+        named = ", ".join(f"{c!r} ({sh})" for c, sh in sorted(shaped.items()))
+        raise AllocatorError(f"importance sampling: {machine.name!r} has non-normal errors: distribution of "
+                             f"{named} in the model file; allowed: normal errors, independent or correlated "
+                             "(use --method mc, or --distribution normal)")
     return tr.factor
 
 
