@@ -8,11 +8,11 @@ Method (directional importance sampling)
 ----------------------------------------
 Write ``δ = s ⊙ z`` with ``z ~ N(0, I_n)`` (normal parameters, ``s`` = σ). To first
 order ``e = A z`` with ``A = J diag(s)`` (3 × n), whose thin SVD ``A = U diag(σ_i) Vᵀ``
-has ``k ≤ 3`` non-zero singular values. Correlated normal parameters, ``δ = s ⊙ (F z)``
+has ``k ≤ 3`` non-zero singular values. (Correlated normal parameters, ``δ = s ⊙ (F z)``
 with ``F Fᵀ`` their correlation matrix, are the same problem with ``A = J diag(s) F``:
-``z`` stays standard normal, and only the map from ``z`` to ``δ`` changes. Split ``z = V y + z_⊥`` with ``y = Vᵀ z``:
-under the nominal law ``y ~ N(0, I_k)`` and ``z_⊥`` are independent, and the first-order
-error depends on ``y`` alone. Write ``y = R u`` with ``u`` uniform on the unit sphere
+``z`` stays standard normal, and only the map from ``z`` to ``δ`` changes.) Split
+``z = V y + z_⊥`` with ``y = Vᵀ z``: under the nominal law ``y ~ N(0, I_k)`` and
+``z_⊥`` are independent, and the first-order error depends on ``y`` alone. Write ``y = R u`` with ``u`` uniform on the unit sphere
 and ``R ~ χ_k`` independent of ``u``. In direction ``u`` the first-order failure set is
 ``R > ρ(u) = r / ‖diag(σ) u‖``.
 
