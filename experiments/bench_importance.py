@@ -1,6 +1,7 @@
 """Rare failures P(e_v > r) on the nonlinear chain by importance sampling, against the exact first order.
 
-For each machine (at its first scheme's critical pose) and each first-order failure
+For each machine (the built-in ones and vmc_3axis with correlated x-axis errors, at its
+first scheme's critical pose) and each first-order failure
 probability 1e-3 … 1e-9 the radius is set so that the exact first-order tail is that
 value; the importance-sampling estimate on the compiled nonlinear chain is reported with
 its 95 % interval, effective sample size, samples and wall time. Plain Monte Carlo would
@@ -14,7 +15,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -27,10 +27,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from allocator import load_model  # noqa: E402
 from allocator.prob import ball_probability  # noqa: E402
+from allocator.report.io import write_json  # noqa: E402
 from allocator.synthesis import exact, importance  # noqa: E402
 
 P_FAILS = [1e-3, 1e-5, 1e-7, 1e-9]
-MACHINES = ["shoe_last", "vmc_3axis", "five_axis"]
+MACHINES = ["shoe_last", "vmc_3axis", "five_axis", "vmc_3axis, x axis at ρ = 0.6"]
+"""The built-in machines, and one with correlated parameters: the shipped vmc_3axis with
+every parameter of its x axis correlated pairwise by 0.6 (a ``[[correlations]]`` group)."""
+
+
+def _machine(name: str):
+    if "," not in name:
+        return load_model(name)
+    import tomllib
+
+    from allocator import machine_from_dict
+    from allocator.model import builtin_models
+
+    data = tomllib.loads(builtin_models()["vmc_3axis"].read_text(encoding="utf-8"))
+    data["correlations"] = [{"components": ["x axis"], "coefficient": 0.6}]
+    return machine_from_dict(data, source=name)
 
 
 _radius_for = importance.radius_for_failure
@@ -65,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     load_before = [round(x, 2) for x in os.getloadavg()]
     for name in MACHINES:
-        machine = load_model(name)
+        machine = _machine(name)
         scheme = next(iter(machine.schemes))
         crit = exact.critical_pose(machine, scheme, radius=0.05)
         cov = exact.covariance(machine, scheme, station=crit.station, pose=crit.pose)
@@ -82,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                 "p_fail_first_order": est.p_fail_first_order, "p_fail": est.p_fail, "ci_fail": list(est.ci_fail),
                 "relative_half_width": est.relative_half_width, "ess": est.ess, "samples": est.samples,
                 "failures": est.failures, "min_radius_ratio": est.min_radius_ratio, "wall_s": wall,
+                "correlated": est.correlated,
                 "ratio_to_first_order": est.p_fail / est.p_fail_first_order,
                 "plain_mc_samples_for_same_half_width": (1.96 / est.relative_half_width) ** 2 * (1 - p) / p,
             })
@@ -96,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=2) + "\n")
+    write_json(out, record)
     print(f"wrote {out}")
     return 0
 
