@@ -31,22 +31,28 @@ from allocator.report.io import write_json  # noqa: E402
 from allocator.synthesis import exact, importance  # noqa: E402
 
 P_FAILS = [1e-3, 1e-5, 1e-7, 1e-9]
-MACHINES = ["shoe_last", "vmc_3axis", "five_axis", "vmc_3axis, x axis at ρ = 0.6"]
-"""The built-in machines, and one with correlated parameters: the shipped vmc_3axis with
-every parameter of its x axis correlated pairwise by 0.6 (a ``[[correlations]]`` group)."""
+MACHINES: dict[str, tuple[str, list[dict]]] = {
+    "shoe_last": ("shoe_last", []),
+    "vmc_3axis": ("vmc_3axis", []),
+    "five_axis": ("five_axis", []),
+    "vmc_3axis, x axis at ρ = 0.6": ("vmc_3axis", [{"components": ["x axis"], "coefficient": 0.6}]),
+}
+"""Row label → (built-in model, ``[[correlations]]`` groups added to it): the built-in
+machines, and vmc_3axis with every parameter of its x axis correlated pairwise by 0.6."""
 
 
-def _machine(name: str):
-    if "," not in name:
+def _machine(label: str):
+    name, groups = MACHINES[label]
+    if not groups:
         return load_model(name)
     import tomllib
 
     from allocator import machine_from_dict
     from allocator.model import builtin_models
 
-    data = tomllib.loads(builtin_models()["vmc_3axis"].read_text(encoding="utf-8"))
-    data["correlations"] = [{"components": ["x axis"], "coefficient": 0.6}]
-    return machine_from_dict(data, source=name)
+    data = tomllib.loads(builtin_models()[name].read_text(encoding="utf-8"))
+    data["correlations"] = groups
+    return machine_from_dict(data, source=label)
 
 
 _radius_for = importance.radius_for_failure

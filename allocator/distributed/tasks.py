@@ -302,7 +302,7 @@ def certify_stations(
         gap=float(worst["worst_probability"] - low["lower_bound"]), gap_requested=float(gap), target=float(target),
         radius=float(radius), grades=dict(assignment), seconds=time.perf_counter() - start,
         per_station={name: c["per_station"][name] for name, c in zip(names, parts)},
-        correlated=any(c.get("correlated", False) for c in parts),
+        correlated=any(c["correlated"] for c in parts),
     )
     info = {"scheduler": _where(client), "workers": _workers(client), "tasks": len(calls),
             "wall_s": cert.seconds}

@@ -334,25 +334,20 @@ def box_lower_bounds(
         a_lo, a_hi = (np.swapaxes(a.reshape(n, *lead, n_par, 3), -1, -2) for a in pair)
         return (a_lo, a_hi) if white is None else _times(a_lo, a_hi, white)
 
-    j_lo, j_hi = shaped(sb.f_jac(lo, hi))
-    sup_j = np.maximum(np.abs(j_lo), np.abs(j_hi))
-    w_hull = np.maximum(np.maximum(j_hi - jc, jc - j_lo), 0.0)
-    g_lo, g_hi = shaped(sb.f_djac(lo, hi), d)                            # (N, d, 3, m)
-    sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
-    w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
-    h_lo, h_hi = shaped(sb.f_d2jac(lo, hi), d, d)                       # (N, l, k, 3, m)
+    enclosures = [*shaped(sb.f_jac(lo, hi)), *shaped(sb.f_djac(lo, hi), d),   # (N, 3, m), (N, d, 3, m)
+                  *shaped(sb.f_d2jac(lo, hi), d, d)]                          # (N, l, k, 3, m)
     # An enclosure that is not finite (a division by an interval holding 0) bounds nothing:
     # such a box gets the bound 0, and its enclosures are zeroed so the rest stays finite.
     unbounded = np.zeros(n, dtype=bool)
-    for a in (j_lo, j_hi, g_lo, g_hi, h_lo, h_hi):
+    for a in enclosures:
         unbounded |= ~np.isfinite(a).reshape(n, -1).all(axis=1)
     if unbounded.any():
-        j_lo, j_hi, g_lo, g_hi, h_lo, h_hi = (np.where(unbounded.reshape((n,) + (1,) * (a.ndim - 1)), 0.0, a)
-                                              for a in (j_lo, j_hi, g_lo, g_hi, h_lo, h_hi))
-        sup_j = np.maximum(np.abs(j_lo), np.abs(j_hi))
-        w_hull = np.maximum(np.maximum(j_hi - jc, jc - j_lo), 0.0)
-        sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
-        w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
+        enclosures = [np.where(unbounded.reshape((n,) + (1,) * (a.ndim - 1)), 0.0, a) for a in enclosures]
+    j_lo, j_hi, g_lo, g_hi, h_lo, h_hi = enclosures
+    sup_j = np.maximum(np.abs(j_lo), np.abs(j_hi))
+    w_hull = np.maximum(np.maximum(j_hi - jc, jc - j_lo), 0.0)
+    sup_g = np.maximum(np.abs(g_lo), np.abs(g_hi))
+    w1 = np.einsum("ndik,nd->nik", sup_g, half) * (1 + 1e-12)
     sup_h = np.maximum(np.abs(h_lo), np.abs(h_hi))
     hh = (half[:, :, None] * half[:, None, :]).reshape(n, d * d)
     w2 = np.einsum("npim,np->nim", sup_h.reshape(n, d * d, 3, m), hh, optimize=True) * (1 + 1e-12)
